@@ -1,0 +1,201 @@
+"""Episode replay buffer for QMIX: whole joint-team episodes, sampled as padded sequences."""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
+from stable_baselines3.common.vec_env import VecNormalize
+
+
+class EpisodeBatch(NamedTuple):
+    """A minibatch of ``B`` episodes cut to their longest filled length ``T``.
+
+    Observation-like fields have ``T + 1`` steps (the last is the final next observation).
+    """
+
+    obs: th.Tensor  # (B, T+1, n_agents, obs_dim)
+    state: th.Tensor  # (B, T+1, state_dim)
+    action_mask: th.Tensor  # (B, T+1, n_agents, n_actions) bool
+    actions: th.Tensor  # (B, T, n_agents) int64
+    rewards: th.Tensor  # (B, T)
+    terminated: th.Tensor  # (B, T) 1.0 where the episode really ended (not a time limit)
+    filled: th.Tensor  # (B, T) 1.0 on real steps, 0.0 on padding
+    expert: th.Tensor  # (B, T) 1.0 where an expert chose the joint action
+    indices: np.ndarray  # (B,) buffer slots sampled
+
+
+class EpisodeReplayBuffer(ReplayBuffer):
+    """Replay buffer of whole episodes, one slot per episode, written step by step per env.
+
+    It subclasses SB3's ``ReplayBuffer`` (so ``save_replay_buffer`` / ``load_replay_buffer`` work)
+    but stores ``(episode, step)`` arrays instead of flat transitions, because recurrent agents
+    must be unrolled over whole episodes and feed-forward ones train on the same batches.
+    Only finished episodes are sampled. Episodes longer than ``max_episode_length`` continue
+    in a fresh slot (the recurrent state then restarts there, as in a truncated BPTT).
+
+    :param buffer_size: capacity in transitions (SB3's unit); it holds
+        ``buffer_size // max_episode_length`` episodes.
+    :param observation_space: the adapter's Dict observation space.
+    :param action_space: the adapter's ``MultiDiscrete`` action space.
+    :param device: where sampled tensors go.
+    :param n_envs: number of envs writing into the buffer.
+    :param max_episode_length: steps per slot.
+    :param optimize_memory_usage: unused (accepted for SB3 compatibility).
+    :param handle_timeout_termination: treat ``TimeLimit.truncated`` as a cut, not an end (bootstrap).
+    """
+
+    def __init__(
+        self,
+        buffer_size: int,
+        observation_space: spaces.Dict,
+        action_space: spaces.MultiDiscrete,
+        device: th.device | str = "auto",
+        n_envs: int = 1,
+        max_episode_length: int = 25,
+        optimize_memory_usage: bool = False,
+        handle_timeout_termination: bool = True,
+    ) -> None:
+        BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        if max_episode_length < 1:
+            raise ValueError(f"max_episode_length must be >= 1, got {max_episode_length}.")
+        self.max_episode_length = int(max_episode_length)
+        self.n_episodes = max(buffer_size // self.max_episode_length, 1)
+        self.handle_timeout_termination = handle_timeout_termination
+        n_agents, obs_dim = observation_space["obs"].shape
+        n_actions = observation_space["action_mask"].shape[1]
+        state_dim = observation_space["state"].shape[0]
+        E, L = self.n_episodes, self.max_episode_length
+        self.obs = np.zeros((E, L + 1, n_agents, obs_dim), dtype=np.float32)
+        self.state = np.zeros((E, L + 1, state_dim), dtype=np.float32)
+        self.action_mask = np.zeros((E, L + 1, n_agents, n_actions), dtype=bool)
+        self.actions = np.zeros((E, L, n_agents), dtype=np.int64)
+        self.rewards = np.zeros((E, L), dtype=np.float32)
+        self.terminated = np.zeros((E, L), dtype=np.float32)
+        self.expert = np.zeros((E, L), dtype=np.float32)
+        self.lengths = np.zeros(E, dtype=np.int64)  # filled steps per slot
+        self.complete = np.zeros(E, dtype=bool)  # only finished slots are sampled
+        self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
+        self._step = np.zeros(n_envs, dtype=np.int64)
+        self._n_transitions = 0
+        # Set by the expert hook before `add`: which envs' actions came from an expert.
+        self.pending_expert: np.ndarray | None = None
+
+    # ----------------------------------------------------------------- writing
+    def _open_slot(self, env: int) -> int:
+        slot = self.pos
+        self.pos = (self.pos + 1) % self.n_episodes
+        if self.pos == 0:
+            self.full = True
+        if self.complete[slot]:
+            self._n_transitions -= int(self.lengths[slot])
+        self.complete[slot] = False
+        self.lengths[slot] = 0
+        # A slot still being written by another env is never reused: that env restarts elsewhere.
+        for other in np.flatnonzero(self._slot == slot):
+            self._slot[other] = -1
+        self._slot[env] = slot
+        self._step[env] = 0
+        return slot
+
+    def add(  # type: ignore[override]
+        self,
+        obs: dict[str, np.ndarray],
+        next_obs: dict[str, np.ndarray],
+        action: np.ndarray,
+        reward: np.ndarray,
+        done: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        """Append one vector step: ``obs`` / ``next_obs`` batches with a leading ``n_envs`` axis.
+
+        :param obs: observation the actions were chosen on.
+        :param next_obs: next observation (the terminal one where an episode ended).
+        :param action: ``(n_envs, n_agents)`` joint actions.
+        :param reward: ``(n_envs,)`` team rewards.
+        :param done: ``(n_envs,)`` episode ends (termination or truncation).
+        :param infos: per-env infos; ``TimeLimit.truncated`` marks time-limit cuts.
+        """
+        action = np.asarray(action).reshape(self.n_envs, -1)
+        expert = self.pending_expert if self.pending_expert is not None else np.zeros(self.n_envs, dtype=bool)
+        self.pending_expert = None
+        for env in range(self.n_envs):
+            slot = self._slot[env]
+            if slot < 0:
+                slot = self._open_slot(env)
+            t = self._step[env]
+            if t == 0:
+                self._write_obs(slot, 0, obs, env)
+            self.actions[slot, t] = action[env]
+            self.rewards[slot, t] = reward[env]
+            timeout = self.handle_timeout_termination and infos[env].get("TimeLimit.truncated", False)
+            self.terminated[slot, t] = float(done[env] and not timeout)
+            self.expert[slot, t] = float(expert[env])
+            self._write_obs(slot, t + 1, next_obs, env)
+            self._step[env] = t + 1
+            self.lengths[slot] = t + 1
+            if done[env] or t + 1 == self.max_episode_length:
+                self.complete[slot] = True
+                self._n_transitions += int(t + 1)
+                if done[env]:
+                    self._slot[env] = -1
+                else:
+                    # Episode goes on past the slot length: continue in a new slot from next_obs.
+                    new_slot = self._open_slot(env)
+                    self._write_obs(new_slot, 0, next_obs, env)
+
+    def _write_obs(self, slot: int, t: int, obs: dict[str, np.ndarray], env: int) -> None:
+        self.obs[slot, t] = obs["obs"][env]
+        self.state[slot, t] = obs["state"][env]
+        self.action_mask[slot, t] = obs["action_mask"][env]
+
+    # ----------------------------------------------------------------- reading
+    def size(self) -> int:
+        """Number of transitions in finished episodes (what can be sampled)."""
+        return self._n_transitions
+
+    def n_complete(self) -> int:
+        """Number of finished episodes held."""
+        return int(self.complete.sum())
+
+    def sample(self, batch_size: int, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
+        """Sample ``batch_size`` finished episodes uniformly (with replacement if fewer are held).
+
+        :param batch_size: number of episodes.
+        :param env: unused (VecNormalize is not supported for Dict team observations).
+        :return: the padded batch, cut to its longest episode.
+        """
+        candidates = np.flatnonzero(self.complete)
+        if candidates.size == 0:
+            raise RuntimeError("The replay buffer holds no finished episode yet. Fix: raise learning_starts.")
+        replace = candidates.size < batch_size
+        indices = np.random.choice(candidates, size=batch_size, replace=replace)
+        return self._get_samples(indices)
+
+    def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
+        T = int(self.lengths[batch_inds].max())
+        filled = (np.arange(T)[None, :] < self.lengths[batch_inds][:, None]).astype(np.float32)
+        to = self.to_torch
+        return EpisodeBatch(
+            obs=to(self.obs[batch_inds, : T + 1]),
+            state=to(self.state[batch_inds, : T + 1]),
+            action_mask=th.as_tensor(self.action_mask[batch_inds, : T + 1], device=self.device),
+            actions=th.as_tensor(self.actions[batch_inds, :T], device=self.device),
+            rewards=to(self.rewards[batch_inds, :T]),
+            terminated=to(self.terminated[batch_inds, :T]),
+            filled=to(filled),
+            expert=to(self.expert[batch_inds, :T]),
+            indices=batch_inds,
+        )
+
+    def reset(self) -> None:
+        """Empty the buffer."""
+        super().reset()
+        self.complete[:] = False
+        self.lengths[:] = 0
+        self._slot[:] = -1
+        self._step[:] = 0
+        self._n_transitions = 0

@@ -1,0 +1,15 @@
+"""Multi-agent env adapters: PettingZoo ``ParallelEnv`` -> gymnasium env -> SB3 VecEnv."""
+
+from sb3_qmix.envs.adapter import ParallelEnvAdapter
+from sb3_qmix.envs.entities import EntityLayout, register_entity_layout
+from sb3_qmix.envs.make import make_ma_vec_env, make_parallel_env
+from sb3_qmix.envs.two_step import TwoStepGame
+
+__all__ = [
+    "EntityLayout",
+    "ParallelEnvAdapter",
+    "TwoStepGame",
+    "make_ma_vec_env",
+    "make_parallel_env",
+    "register_entity_layout",
+]

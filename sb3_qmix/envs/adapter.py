@@ -1,0 +1,219 @@
+"""A gymnasium view of a cooperative PettingZoo ``ParallelEnv``: one env slot holds the whole team."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from pettingzoo.utils.env import AECEnv, ParallelEnv
+
+from sb3_qmix.envs.entities import EntityLayout, find_entity_layout
+
+NO_OP = 0  # the action a departed agent is left with; PettingZoo's MPE and most grid envs use 0
+_EPISODE_LIMIT_ATTRS = ("max_cycles", "max_steps", "max_episode_steps", "episode_limit")
+
+
+def find_episode_limit(parallel_env: Any) -> int | None:
+    """The env's time limit, read from common attribute names on it or its unwrapped env.
+
+    :param parallel_env: a PettingZoo env.
+    :return: the limit in steps, or ``None`` when the env declares none.
+    """
+    for obj in (parallel_env, getattr(parallel_env, "unwrapped", None)):
+        for attr in _EPISODE_LIMIT_ATTRS:
+            value = getattr(obj, attr, None)
+            if isinstance(value, (int, np.integer)) and value > 0:
+                return int(value)
+    return None
+
+
+class ParallelEnvAdapter(gym.Env):
+    """Wrap a PettingZoo ``ParallelEnv`` so the whole team is one gymnasium env.
+
+    QMIX needs joint transitions and the global state, so a VecEnv slot is one environment,
+    never one agent (unlike SuperSuit's parameter-sharing vec env).
+
+    Observation: ``Dict(obs=Box(n_agents, obs_dim), state=Box(state_dim), action_mask=MultiBinary((n_agents, n_actions)))``
+    with agents in ``possible_agents`` order. Action: ``MultiDiscrete([n_actions] * n_agents)``.
+    Reward: one scalar team reward. Agents with smaller observations or fewer actions are
+    zero-padded and their extra actions masked out. An agent that leaves the episode early gets
+    a zero observation, only the no-op action (index 0) available, and no share of the reward.
+
+    ``terminated`` is True when every agent terminated; an episode cut by a time limit
+    (any agent truncated) is ``truncated``, so learners bootstrap through it.
+
+    :param parallel_env: a PettingZoo ``ParallelEnv`` whose agents have ``Discrete`` actions.
+    :param reward_aggregation: ``"sum"`` (default) or ``"mean"`` of the live agents' rewards.
+    :param entity_layout: how each agent's observation splits into entities (for ``AttnPolicy``);
+        looked up from the env's name when omitted.
+    """
+
+    metadata = {"render_modes": ["human", "rgb_array"]}
+
+    def __init__(
+        self,
+        parallel_env: ParallelEnv,
+        reward_aggregation: str = "sum",
+        entity_layout: EntityLayout | None = None,
+    ) -> None:
+        super().__init__()
+        if isinstance(parallel_env, AECEnv):
+            raise TypeError(
+                "ParallelEnvAdapter needs a PettingZoo ParallelEnv, got an AEC env "
+                f"({type(parallel_env).__name__}). Fix: use the module's `parallel_env()` constructor, "
+                "or convert with `pettingzoo.utils.conversions.aec_to_parallel(env)`."
+            )
+        if not isinstance(parallel_env, ParallelEnv) and not hasattr(parallel_env, "possible_agents"):
+            raise TypeError(
+                f"ParallelEnvAdapter needs a PettingZoo ParallelEnv, got {type(parallel_env).__name__}. "
+                "Fix: pass e.g. `mpe2.simple_spread_v3.parallel_env()`."
+            )
+        if reward_aggregation not in ("sum", "mean"):
+            raise ValueError(f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}.")
+        self.parallel_env = parallel_env
+        self.reward_aggregation = reward_aggregation
+        self.possible_agents: list[str] = list(parallel_env.possible_agents)
+        self.n_agents = len(self.possible_agents)
+        if self.n_agents == 0:
+            raise ValueError("The env has no agents (`possible_agents` is empty).")
+
+        self._obs_dims: list[int] = []
+        self._n_actions: list[int] = []
+        self._has_own_mask = False
+        for agent in self.possible_agents:
+            act_space = parallel_env.action_space(agent)
+            if not isinstance(act_space, spaces.Discrete):
+                raise ValueError(
+                    f"Agent {agent!r} has a {type(act_space).__name__} action space; QMIX needs Discrete actions. "
+                    "Fix: build the env with discrete actions (for MPE: `continuous_actions=False`)."
+                )
+            self._n_actions.append(int(act_space.n))
+            obs_space = parallel_env.observation_space(agent)
+            if isinstance(obs_space, spaces.Dict) and "action_mask" in obs_space.spaces:
+                # PettingZoo's convention for envs with legal-action masks.
+                self._has_own_mask = True
+                obs_space = obs_space["observation"]
+            self._obs_dims.append(int(spaces.flatdim(obs_space)))
+        self.obs_dim = max(self._obs_dims)
+        self.n_actions = max(self._n_actions)
+        self.heterogeneous = len(set(self._obs_dims)) > 1 or len(set(self._n_actions)) > 1
+
+        self._state_dim = self.n_agents * self.obs_dim
+        state_space = getattr(parallel_env, "state_space", None)
+        self._env_has_state = isinstance(state_space, spaces.Box)
+        if self._env_has_state:
+            self._state_dim = int(np.prod(state_space.shape))
+
+        self.observation_space = spaces.Dict(
+            {
+                "obs": spaces.Box(-np.inf, np.inf, (self.n_agents, self.obs_dim), np.float32),
+                "state": spaces.Box(-np.inf, np.inf, (self._state_dim,), np.float32),
+                "action_mask": spaces.MultiBinary((self.n_agents, self.n_actions)),
+            }
+        )
+        self.action_space = spaces.MultiDiscrete([self.n_actions] * self.n_agents)
+        # Actions each agent really has (padded ones are never available).
+        self._static_mask = np.zeros((self.n_agents, self.n_actions), dtype=np.int8)
+        for i, n in enumerate(self._n_actions):
+            self._static_mask[i, :n] = 1
+        self.render_mode = getattr(parallel_env, "render_mode", None)
+        self.max_episode_length = find_episode_limit(parallel_env)
+        self.entity_layout = entity_layout or find_entity_layout(parallel_env, self.obs_dim, self.n_agents)
+        self._live: list[bool] = [False] * self.n_agents
+        self._terminated: list[bool] = [False] * self.n_agents
+
+    # ------------------------------------------------------------------ helpers
+    def _agent_obs(self, agent_index: int, raw: Any) -> tuple[np.ndarray, np.ndarray]:
+        agent = self.possible_agents[agent_index]
+        mask = self._static_mask[agent_index].copy()
+        obs_space = self.parallel_env.observation_space(agent)
+        if self._has_own_mask and isinstance(raw, dict) and "action_mask" in raw:
+            own = np.asarray(raw["action_mask"], dtype=np.int8).reshape(-1)
+            mask[: own.shape[0]] &= own
+            raw, obs_space = raw["observation"], obs_space["observation"]
+        flat = np.asarray(spaces.flatten(obs_space, raw), dtype=np.float32)
+        padded = np.zeros(self.obs_dim, dtype=np.float32)
+        padded[: flat.shape[0]] = flat
+        return padded, mask
+
+    def _pack(self, raw_obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        # An agent's last observation is kept on the step it leaves (a time-limit cut bootstraps
+        # from it, with its real action mask); a terminated agent is left with only the no-op.
+        obs = np.zeros((self.n_agents, self.obs_dim), dtype=np.float32)
+        mask = np.zeros((self.n_agents, self.n_actions), dtype=np.int8)
+        for i, agent in enumerate(self.possible_agents):
+            if agent in raw_obs:
+                obs[i], mask[i] = self._agent_obs(i, raw_obs[agent])
+            if self._terminated[i] or agent not in raw_obs:
+                mask[i] = 0
+                mask[i, NO_OP] = 1
+        if self._env_has_state:
+            state = np.asarray(self.parallel_env.state(), dtype=np.float32).reshape(-1)
+        else:
+            state = obs.reshape(-1).copy()
+        return {"obs": obs, "state": state, "action_mask": mask}
+
+    # ------------------------------------------------------------------ gym API
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Reset the wrapped env.
+
+        :param seed: seed forwarded to ``parallel_env.reset``.
+        :param options: options forwarded to ``parallel_env.reset``.
+        :return: the Dict observation and an info dict with the per-agent infos.
+        """
+        super().reset(seed=seed)
+        raw_obs, infos = self.parallel_env.reset(seed=seed, options=options)
+        agents = list(self.parallel_env.agents)
+        if set(agents) != set(self.possible_agents):
+            raise ValueError(
+                f"After reset the env has agents {agents}, but it declared possible_agents {self.possible_agents}. "
+                "QMIX needs the same agent set every episode (agents may leave during one). "
+                "Fix: make `reset` start every episode with all `possible_agents`."
+            )
+        self._live = [True] * self.n_agents
+        self._terminated = [False] * self.n_agents
+        return self._pack(raw_obs), {"agent_infos": infos}
+
+    def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        """Step all live agents with one joint action.
+
+        :param action: ``(n_agents,)`` integer actions in ``possible_agents`` order.
+        :return: observation, team reward, terminated, truncated, info (``agent_rewards``: ``(n_agents,)``).
+        """
+        action = np.asarray(action).reshape(self.n_agents)
+        joint = {
+            agent: int(action[i])
+            for i, agent in enumerate(self.possible_agents)
+            if self._live[i] and agent in self.parallel_env.agents
+        }
+        raw_obs, rewards, terminations, truncations, infos = self.parallel_env.step(joint)
+        agent_rewards = np.zeros(self.n_agents, dtype=np.float32)
+        any_truncated = False
+        for i, agent in enumerate(self.possible_agents):
+            if agent not in joint:
+                continue
+            agent_rewards[i] = float(rewards.get(agent, 0.0))
+            if terminations.get(agent, False) or truncations.get(agent, False):
+                self._live[i] = False
+                any_truncated = any_truncated or bool(truncations.get(agent, False))
+                self._terminated[i] = not truncations.get(agent, False)
+        n_acting = max(len(joint), 1)
+        team_reward = float(agent_rewards.sum())
+        if self.reward_aggregation == "mean":
+            team_reward /= n_acting
+        done = not any(self._live) or len(self.parallel_env.agents) == 0
+        truncated = done and any_truncated
+        terminated = done and not truncated
+        return self._pack(raw_obs), team_reward, terminated, truncated, {"agent_rewards": agent_rewards, "agent_infos": infos}
+
+    def render(self) -> Any:
+        """Render through the wrapped env (its ``render_mode`` decides the output)."""
+        return self.parallel_env.render()
+
+    def close(self) -> None:
+        """Close the wrapped env."""
+        self.parallel_env.close()

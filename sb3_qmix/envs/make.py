@@ -1,0 +1,136 @@
+"""Build PettingZoo envs by name and stack them into SB3 VecEnvs, one env (not one agent) per slot."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import pkgutil
+from collections.abc import Callable
+from typing import Any
+
+from pettingzoo.utils.env import AECEnv, ParallelEnv
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+
+from sb3_qmix.envs.adapter import ParallelEnvAdapter
+
+EnvSpec = str | Callable[..., ParallelEnv] | ParallelEnv
+
+# Envs shipped with this package, addressed by name like the mpe2 ones.
+BUILTIN_ENVS = {"two_step_v0": "sb3_qmix.envs.two_step:parallel_env"}
+
+
+def _mpe2_names() -> list[str]:
+    try:
+        import mpe2
+    except ImportError:
+        return []
+    return sorted(m.name for m in pkgutil.iter_modules(mpe2.__path__) if m.name.endswith(tuple("0123456789")))
+
+
+def _import_factory(path: str) -> Callable[..., Any]:
+    module_name, _, attr = path.partition(":")
+    try:
+        module = importlib.import_module(module_name)
+        return getattr(module, attr)
+    except (ImportError, AttributeError) as exc:
+        raise ValueError(
+            f"Cannot import env factory {path!r} ({exc}). Fix: give 'package.module:function' "
+            "where function returns a PettingZoo ParallelEnv."
+        ) from exc
+
+
+def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
+    """Turn an env name or import path into a callable that builds the PettingZoo env.
+
+    :param env: an mpe2 module name (``"simple_spread_v3"``), a built-in name (``"two_step_v0"``),
+        a ``"package.module:factory"`` path, or a callable.
+    :return: a callable taking the env kwargs.
+    """
+    if callable(env):
+        return env
+    if not isinstance(env, str):
+        raise TypeError(f"env must be a name, an import path or a callable, got {type(env).__name__}.")
+    if ":" in env:
+        return _import_factory(env)
+    if env in BUILTIN_ENVS:
+        return _import_factory(BUILTIN_ENVS[env])
+    names = _mpe2_names()
+    if env not in names:
+        raise ValueError(
+            f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + names}. "
+            "Fix: use one of them, a 'package.module:factory' path, or pass a callable returning a ParallelEnv."
+        )
+    module = importlib.import_module(f"mpe2.{env}")
+    return module.parallel_env
+
+
+def make_parallel_env(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) -> ParallelEnv:
+    """Build one PettingZoo ``ParallelEnv``.
+
+    :param env: see :func:`env_factory`, or a ready ``ParallelEnv``.
+    :param env_kwargs: keyword arguments for the factory.
+    :return: the env.
+    """
+    if isinstance(env, (ParallelEnv, AECEnv)):
+        parallel = env
+    else:
+        parallel = env_factory(env)(**(env_kwargs or {}))
+    if isinstance(parallel, AECEnv):
+        raise TypeError(
+            f"{type(parallel).__name__} is an AEC env; QMIX needs a ParallelEnv. Fix: use the module's "
+            "`parallel_env()` or `pettingzoo.utils.conversions.aec_to_parallel(env)`."
+        )
+    return parallel
+
+
+def make_ma_vec_env(
+    env: EnvSpec,
+    n_envs: int = 1,
+    seed: int | None = None,
+    env_kwargs: dict[str, Any] | None = None,
+    vec_env_cls: type[DummyVecEnv] | type[SubprocVecEnv] | None = None,
+    reward_aggregation: str = "sum",
+    monitor_dir: str | None = None,
+    vec_env_kwargs: dict[str, Any] | None = None,
+) -> VecEnv:
+    """Create a VecEnv of :class:`ParallelEnvAdapter`, modelled on SB3's ``make_vec_env``.
+
+    Each slot is one whole multi-agent env wrapped in SB3's ``Monitor`` (team return and length).
+
+    :param env: an mpe2 module name, a built-in name, ``"package.module:factory"``, or a callable
+        returning a ``ParallelEnv``.
+    :param n_envs: number of envs stepped together.
+    :param seed: seed of the first env; env ``i`` gets ``seed + i``.
+    :param env_kwargs: keyword arguments for the env factory (e.g. ``dict(N=3, max_cycles=25)``).
+    :param vec_env_cls: ``DummyVecEnv`` (default) or ``SubprocVecEnv``.
+    :param reward_aggregation: ``"sum"`` or ``"mean"`` over agents.
+    :param monitor_dir: where ``Monitor`` writes its CSV files (``None``: not written).
+    :param vec_env_kwargs: keyword arguments for the VecEnv class.
+    :return: the VecEnv.
+    """
+    if n_envs < 1:
+        raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
+    if isinstance(env, (ParallelEnv, AECEnv)) and n_envs > 1:
+        raise ValueError("A ready env instance can fill only one slot. Fix: pass its name or factory for n_envs > 1.")
+    factory = env if isinstance(env, (ParallelEnv, AECEnv)) else env_factory(env)
+    # Build one env now so bad specs fail here with a clear message, not in a subprocess.
+    first = ParallelEnvAdapter(make_parallel_env(factory, env_kwargs), reward_aggregation=reward_aggregation)
+
+    def make_slot(rank: int) -> Callable[[], Monitor]:
+        def _init() -> Monitor:
+            adapter = first if rank == 0 else None
+            if adapter is None:
+                adapter = ParallelEnvAdapter(make_parallel_env(factory, env_kwargs), reward_aggregation=reward_aggregation)
+            path = os.path.join(monitor_dir, str(rank)) if monitor_dir is not None else None
+            return Monitor(adapter, filename=path)
+
+        return _init
+
+    vec_env_cls = vec_env_cls or DummyVecEnv
+    if vec_env_cls is SubprocVecEnv:
+        first.close()
+        first = None  # type: ignore[assignment]  # each subprocess builds its own
+    vec_env = vec_env_cls([make_slot(i) for i in range(n_envs)], **(vec_env_kwargs or {}))
+    vec_env.seed(seed)
+    return vec_env

@@ -1,0 +1,182 @@
+"""Agent networks shared by all agents: per-agent observation (+ one-hot id) -> utilities Q_i.
+
+Every network maps one time step ``obs (B, n_agents, obs_dim)`` and a hidden state to
+``q (B, n_agents, n_actions)``; batch rows never interact (each row is one env at one step),
+and agents never see each other's inputs, so execution stays decentralised.
+"""
+
+from __future__ import annotations
+
+import torch as th
+from torch import nn
+from torch.nn import functional as F
+
+from sb3_qmix.envs.entities import EntityLayout, chunk_layout, layout_size
+
+
+class AgentNetwork(nn.Module):
+    """Base class. Subclasses set ``recurrent`` and implement :meth:`forward`."""
+
+    recurrent = False
+
+    def __init__(self, obs_dim: int, n_agents: int, n_actions: int) -> None:
+        super().__init__()
+        self.obs_dim, self.n_agents, self.n_actions = obs_dim, n_agents, n_actions
+        self.register_buffer("agent_ids", th.eye(n_agents), persistent=False)
+
+    def with_ids(self, obs: th.Tensor) -> th.Tensor:
+        """Append the one-hot agent id: ``(B, n_agents, obs_dim) -> (B, n_agents, obs_dim + n_agents)``."""
+        return th.cat([obs, self.agent_ids.expand(obs.shape[0], -1, -1)], dim=-1)
+
+    def initial_state(self, batch_size: int) -> th.Tensor:
+        """Hidden state at episode start, ``(batch_size, n_agents, state_size)`` (size 0 if not recurrent)."""
+        return th.zeros(batch_size, self.n_agents, self.state_size, device=self.agent_ids.device)
+
+    @property
+    def state_size(self) -> int:
+        """Width of the hidden state carried between steps (0: none)."""
+        return 0
+
+    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        """
+        :param obs: ``(B, n_agents, obs_dim)``.
+        :param hidden: ``(B, n_agents, state_size)`` for recurrent networks.
+        :return: ``q (B, n_agents, n_actions)`` and the next hidden state.
+        """
+        raise NotImplementedError
+
+    def forward_sequence(self, obs: th.Tensor) -> th.Tensor:
+        """Utilities over whole episodes from a zero hidden state.
+
+        :param obs: ``(B, T, n_agents, obs_dim)``.
+        :return: ``(B, T, n_agents, n_actions)``.
+        """
+        B, T = obs.shape[:2]
+        if not self.recurrent:
+            q, _ = self(obs.reshape(B * T, self.n_agents, self.obs_dim))  # time folds into the batch
+            return q.view(B, T, self.n_agents, self.n_actions)
+        hidden = self.initial_state(B)
+        qs = []
+        for t in range(T):  # unroll over time; the batch axis stays the batch axis
+            q, hidden = self(obs[:, t], hidden)
+            qs.append(q)
+        return th.stack(qs, dim=1)
+
+
+class MlpAgent(AgentNetwork):
+    """Feed-forward agent (EPyMARL's default QMIX agent): two hidden ReLU layers.
+
+    :param hidden_dim: width of the hidden layers.
+    """
+
+    def __init__(self, obs_dim: int, n_agents: int, n_actions: int, hidden_dim: int = 64) -> None:
+        super().__init__(obs_dim, n_agents, n_actions)
+        self.net = nn.Sequential(
+            nn.Linear(obs_dim + n_agents, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, hidden_dim),
+            nn.ReLU(),
+            nn.Linear(hidden_dim, n_actions),
+        )
+
+    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        return self.net(self.with_ids(obs)), hidden
+
+
+class RnnAgent(AgentNetwork):
+    """Recurrent agent of the QMIX paper: ``Linear -> ReLU -> GRU (or LSTM) cell -> Linear``.
+
+    The LSTM's ``(h, c)`` travel as one tensor ``[h | c]`` so every hidden state is one array.
+
+    :param hidden_dim: recurrent width.
+    :param rnn_type: ``"gru"`` or ``"lstm"``.
+    """
+
+    recurrent = True
+
+    def __init__(self, obs_dim: int, n_agents: int, n_actions: int, hidden_dim: int = 64, rnn_type: str = "gru") -> None:
+        super().__init__(obs_dim, n_agents, n_actions)
+        if rnn_type not in ("gru", "lstm"):
+            raise ValueError(f"rnn_type must be 'gru' or 'lstm', got {rnn_type!r}.")
+        self.hidden_dim, self.rnn_type = hidden_dim, rnn_type
+        self.fc_in = nn.Linear(obs_dim + n_agents, hidden_dim)
+        self.cell: nn.Module = nn.GRUCell(hidden_dim, hidden_dim) if rnn_type == "gru" else nn.LSTMCell(hidden_dim, hidden_dim)
+        self.fc_out = nn.Linear(hidden_dim, n_actions)
+
+    @property
+    def state_size(self) -> int:
+        return self.hidden_dim * (2 if self.rnn_type == "lstm" else 1)
+
+    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        B = obs.shape[0]
+        if hidden is None:
+            hidden = self.initial_state(B)
+        x = F.relu(self.fc_in(self.with_ids(obs))).reshape(B * self.n_agents, self.hidden_dim)  # (B*N, H)
+        h_in = hidden.reshape(B * self.n_agents, self.state_size)
+        if self.rnn_type == "gru":
+            h = self.cell(x, h_in)
+            new_hidden = h
+        else:
+            h, c = self.cell(x, (h_in[:, : self.hidden_dim], h_in[:, self.hidden_dim :]))
+            new_hidden = th.cat([h, c], dim=-1)
+        q = self.fc_out(h).view(B, self.n_agents, self.n_actions)
+        return q, new_hidden.view(B, self.n_agents, self.state_size)
+
+
+class AttnAgent(AgentNetwork):
+    """Self-attention over the entity tokens of each agent's *own* observation (TransfQMIX-style).
+
+    Each entity group of the layout (for simple_spread: self, landmarks, other agents,
+    communication) has its own linear embedding; a learned token built from the one-hot agent
+    id is prepended, the tokens go through a Transformer encoder, and the id token's output
+    feeds the Q head. Attention is over the entities of one agent at one step: never across
+    agents, envs, time or minibatch rows.
+
+    :param entity_layout: groups ``(name, count, size)``; fixed-size chunks when ``None``.
+    :param embed_dim: token width.
+    :param n_heads: attention heads.
+    :param n_layers: encoder layers.
+    :param hidden_dim: width of the Q head.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_agents: int,
+        n_actions: int,
+        entity_layout: EntityLayout | None = None,
+        embed_dim: int = 32,
+        n_heads: int = 4,
+        n_layers: int = 1,
+        hidden_dim: int = 64,
+    ) -> None:
+        super().__init__(obs_dim, n_agents, n_actions)
+        self.layout = tuple(entity_layout) if entity_layout else chunk_layout(obs_dim)
+        self.padded_dim = max(layout_size(self.layout), obs_dim)
+        self.embeds = nn.ModuleList(nn.Linear(size, embed_dim) for _, _, size in self.layout)
+        self.id_embed = nn.Linear(n_agents, embed_dim)
+        layer = nn.TransformerEncoderLayer(
+            embed_dim, n_heads, dim_feedforward=2 * embed_dim, dropout=0.0, batch_first=True
+        )
+        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.head = nn.Sequential(nn.Linear(embed_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, n_actions))
+
+    def tokens(self, obs: th.Tensor) -> th.Tensor:
+        """Entity tokens: ``(M, obs_dim) -> (M, 1 + n_entities, embed_dim)`` (id token not added yet)."""
+        if self.padded_dim > obs.shape[-1]:
+            obs = F.pad(obs, (0, self.padded_dim - obs.shape[-1]))
+        out, start = [], 0
+        for (_, count, size), embed in zip(self.layout, self.embeds):
+            group = obs[:, start : start + count * size].reshape(obs.shape[0], count, size)  # (M, count, size)
+            out.append(embed(group))
+            start += count * size
+        return th.cat(out, dim=1)
+
+    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        B = obs.shape[0]
+        flat = obs.reshape(B * self.n_agents, self.obs_dim)  # each (env, agent) row is its own sequence
+        ids = self.id_embed(self.agent_ids).repeat(B, 1).unsqueeze(1)  # (B*N, 1, E)
+        x = th.cat([ids, self.tokens(flat)], dim=1)  # (B*N, 1 + n_entities, E)
+        x = self.encoder(x)
+        q = self.head(x[:, 0]).view(B, self.n_agents, self.n_actions)
+        return q, hidden

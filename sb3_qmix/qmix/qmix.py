@@ -1,0 +1,462 @@
+"""QMIX (Rashid et al., 2018) as a Stable-Baselines3 off-policy algorithm."""
+
+from __future__ import annotations
+
+import io
+import pathlib
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from pettingzoo.utils.env import AECEnv, ParallelEnv
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.running_mean_std import RunningMeanStd
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.utils import LinearSchedule, polyak_update
+from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
+
+from sb3_qmix.common.buffers import EpisodeReplayBuffer
+from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
+from sb3_qmix.envs.make import make_ma_vec_env
+from sb3_qmix.qmix.policies import AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
+
+SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
+
+DEFAULT_EPISODE_LENGTH = 100  # slot length when the env declares no time limit
+
+
+def _is_pettingzoo(env: Any) -> bool:
+    return isinstance(env, (ParallelEnv, AECEnv))
+
+
+class QMIX(OffPolicyAlgorithm):
+    """QMIX: monotonic value factorisation for cooperative multi-agent RL.
+
+    Each agent picks ``argmax_a Q_i(o_i, a)`` with one shared agent network (one-hot id input);
+    the mixer combines the chosen utilities with the global state into ``Q_tot`` and the team
+    is trained end to end on the TD error of ``Q_tot``. Learning uses whole episodes from an
+    :class:`~sb3_qmix.common.buffers.EpisodeReplayBuffer` (needed by recurrent agents; the
+    others train on the same batches).
+
+    Paper: https://arxiv.org/abs/1803.11485. Defaults follow EPyMARL's QMIX (see DESIGN.md).
+
+    :param policy: ``"MlpPolicy"``, ``"RnnPolicy"``, ``"AttnPolicy"`` or a :class:`QMIXPolicy` subclass.
+    :param env: a VecEnv of :class:`~sb3_qmix.envs.ParallelEnvAdapter`, one adapter, a PettingZoo
+        ``ParallelEnv``, or an env name for :func:`~sb3_qmix.envs.make_ma_vec_env` (e.g. ``"simple_spread_v3"``).
+    :param learning_rate: Adam learning rate (constant or schedule).
+    :param buffer_size: replay capacity in transitions (episodes held: ``buffer_size // max_episode_length``).
+    :param learning_starts: env steps of uniformly random (available) actions before learning starts.
+    :param batch_size: episodes per minibatch (EPyMARL: 32).
+    :param tau: target update coefficient applied every ``target_update_interval`` steps (1: hard copy).
+    :param gamma: discount factor.
+    :param train_freq: train every ``train_freq`` steps, or ``(n, "episode")``. With several envs an
+        episode unit means ``n * max_episode_length`` vector steps and ``gradient_steps * n_envs``
+        updates, which keeps the update-to-data ratio of one env.
+    :param gradient_steps: gradient steps after each rollout (-1: as many as env steps collected).
+    :param target_update_interval: env steps between target updates.
+    :param exploration_fraction: fraction of training over which epsilon decays.
+    :param exploration_initial_eps: initial epsilon.
+    :param exploration_final_eps: final epsilon.
+    :param max_grad_norm: gradient clipping norm.
+    :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum).
+    :param double_q: pick next actions with the online network, evaluate them with the target.
+    :param normalize_reward: divide rewards by their running std in the TD target (EPyMARL
+        standardises rewards); predictions and logged returns stay in env units.
+    :param max_episode_length: buffer slot length; read from the env's time limit when ``None``.
+    :param n_envs: number of envs when ``env`` is a name (ignored otherwise).
+    :param env_kwargs: keyword arguments for the env when ``env`` is a name.
+    :param replay_buffer_kwargs: extra keyword arguments for the replay buffer.
+    :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean``.
+    :param tensorboard_log: TensorBoard log folder.
+    :param policy_kwargs: policy keyword arguments (e.g. ``dict(hidden_dim=64, rnn_type="lstm")``).
+    :param verbose: 0 silent, 1 info, 2 debug.
+    :param seed: random seed.
+    :param device: torch device.
+    :param _init_setup_model: build the networks now (False when loading).
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
+        "MlpPolicy": MlpPolicy,
+        "RnnPolicy": RnnPolicy,
+        "AttnPolicy": AttnPolicy,
+    }
+    policy: QMIXPolicy
+    replay_buffer: EpisodeReplayBuffer
+
+    def __init__(
+        self,
+        policy: str | type[QMIXPolicy],
+        env: GymEnv | ParallelEnv | str,
+        learning_rate: float | Schedule = 5e-4,
+        buffer_size: int = 125_000,
+        learning_starts: int = 1_000,
+        batch_size: int = 32,
+        tau: float = 1.0,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = (1, "episode"),
+        gradient_steps: int = 1,
+        target_update_interval: int = 5_000,
+        exploration_fraction: float = 0.25,
+        exploration_initial_eps: float = 1.0,
+        exploration_final_eps: float = 0.05,
+        max_grad_norm: float = 10.0,
+        mixer: str = "qmix",
+        double_q: bool = True,
+        normalize_reward: bool = True,
+        max_episode_length: int | None = None,
+        n_envs: int = 1,
+        env_kwargs: dict[str, Any] | None = None,
+        replay_buffer_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if isinstance(env, str):
+            env = make_ma_vec_env(env, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs)
+        if mixer not in ("qmix", "vdn"):
+            raise ValueError(f"Unknown mixer {mixer!r}. Fix: use 'qmix' or 'vdn'.")
+        if isinstance(policy, str):
+            # Resolve the alias here: SB3 rejects the name "MlpPolicy" for Dict observations.
+            if policy not in self.policy_aliases:
+                raise ValueError(f"Unknown policy {policy!r}. Fix: use one of {sorted(self.policy_aliases)}.")
+            policy = self.policy_aliases[policy]  # type: ignore[assignment]
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            learning_rate,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            replay_buffer_class=EpisodeReplayBuffer,
+            replay_buffer_kwargs=replay_buffer_kwargs,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            support_multi_env=True,
+            supported_action_spaces=(spaces.MultiDiscrete,),
+        )
+        self.exploration_initial_eps = exploration_initial_eps
+        self.exploration_final_eps = exploration_final_eps
+        self.exploration_fraction = exploration_fraction
+        self.target_update_interval = target_update_interval
+        self.max_grad_norm = max_grad_norm
+        self.mixer = mixer
+        self.double_q = double_q
+        self.normalize_reward = normalize_reward
+        self.max_episode_length = max_episode_length
+        self.exploration_rate = exploration_initial_eps
+        self._n_calls = 0
+        self.agent_names: list[str] | None = None
+        self._hidden: th.Tensor | None = None  # acting hidden state of recurrent agents, (n_envs, n_agents, H)
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+    @staticmethod
+    def _wrap_env(env: GymEnv, verbose: int = 0, monitor_wrapper: bool = True) -> VecEnv:
+        """Wrap like SB3 does, first turning a PettingZoo env into a :class:`ParallelEnvAdapter`."""
+        if _is_pettingzoo(env):
+            if isinstance(env, AECEnv):
+                raise TypeError(
+                    f"QMIX needs a PettingZoo ParallelEnv, got the AEC env {type(env).__name__}. Fix: use the "
+                    "module's `parallel_env()` or `pettingzoo.utils.conversions.aec_to_parallel(env)`."
+                )
+            adapter = ParallelEnvAdapter(env)
+            return DummyVecEnv([lambda: Monitor(adapter)])
+        return OffPolicyAlgorithm._wrap_env(env, verbose, monitor_wrapper)
+
+    def _check_spaces(self) -> None:
+        space = self.observation_space
+        if not (isinstance(space, spaces.Dict) and {"obs", "state", "action_mask"} <= set(space.spaces)):
+            raise TypeError(
+                f"QMIX needs the multi-agent Dict observation (obs, state, action_mask), got {space}. "
+                "Fix: wrap the PettingZoo env with sb3_qmix.envs.ParallelEnvAdapter or build it with make_ma_vec_env."
+            )
+        nvec = np.asarray(self.action_space.nvec)  # type: ignore[attr-defined]
+        if nvec.ndim != 1 or len(set(nvec.tolist())) != 1 or nvec.shape[0] != space["obs"].shape[0]:
+            raise TypeError(f"Action space {self.action_space} must be MultiDiscrete([n_actions] * n_agents).")
+
+    def _env_attr(self, name: str) -> Any:
+        if self.env is None:
+            return None
+        try:
+            return self.env.get_attr(name, indices=[0])[0]
+        except AttributeError:
+            return None
+
+    def _setup_model(self) -> None:
+        self._check_spaces()
+        if self.max_episode_length is None:
+            self.max_episode_length = self._env_attr("max_episode_length") or DEFAULT_EPISODE_LENGTH
+        if self.agent_names is None:
+            self.agent_names = self._env_attr("possible_agents")
+        if self.policy_class is AttnPolicy or issubclass(self.policy_class, AttnPolicy):
+            if "entity_layout" not in self.policy_kwargs:
+                layout = self._env_attr("entity_layout")
+                if layout is not None:
+                    self.policy_kwargs["entity_layout"] = layout
+        self.replay_buffer_kwargs.setdefault("max_episode_length", self.max_episode_length)
+        self.policy_kwargs["mixer"] = self.mixer
+        super()._setup_model()
+        self._convert_episodic_train_freq()
+        self.exploration_schedule = LinearSchedule(
+            self.exploration_initial_eps, self.exploration_final_eps, self.exploration_fraction
+        )
+        self.reward_rms = RunningMeanStd(shape=())
+        self._hidden = None
+
+    def _convert_episodic_train_freq(self) -> None:
+        # SB3 cannot count episodes across several envs; express the same ratio in vector steps.
+        assert isinstance(self.train_freq, TrainFreq)
+        if self.n_envs > 1 and self.train_freq.unit == TrainFrequencyUnit.EPISODE:
+            assert self.max_episode_length is not None
+            self.train_freq = TrainFreq(self.train_freq.frequency * self.max_episode_length, TrainFrequencyUnit.STEP)
+            if self.gradient_steps > 0:
+                self.gradient_steps *= self.n_envs
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, Any]:
+        result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        if reset_num_timesteps or self._hidden is None:
+            self._hidden = self.policy.agent_net.initial_state(self.n_envs) if self.policy.recurrent else None
+        return result
+
+    # ------------------------------------------------------------------ acting
+    def _obs_tensors(self, observation: dict[str, np.ndarray]) -> tuple[th.Tensor, th.Tensor]:
+        obs = th.as_tensor(observation["obs"], dtype=th.float32, device=self.device)
+        mask = th.as_tensor(observation["action_mask"], device=self.device).bool()
+        return obs, mask
+
+    def _sample_action(
+        self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Epsilon-greedy joint actions for all envs (uniform over available actions while warming up)."""
+        assert self._last_obs is not None and isinstance(self._last_obs, dict)
+        epsilon = 1.0 if self.num_timesteps < learning_starts else self.exploration_rate
+        obs, mask = self._obs_tensors(self._last_obs)
+        with th.no_grad():
+            actions, self._hidden, _ = self.policy.act(obs, mask, self._hidden, epsilon)
+        actions_np = actions.cpu().numpy()
+        return actions_np, actions_np
+
+    def _store_transition(
+        self,
+        replay_buffer: ReplayBuffer,
+        buffer_action: np.ndarray,
+        new_obs: np.ndarray | dict[str, np.ndarray],
+        reward: np.ndarray,
+        dones: np.ndarray,
+        infos: list[dict[str, Any]],
+    ) -> None:
+        self.reward_rms.update(np.asarray(reward, dtype=np.float64))
+        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        if self._hidden is not None and dones.any():
+            self._hidden[th.as_tensor(dones, device=self.device)] = 0.0  # new episode, fresh memory
+
+    def _on_step(self) -> None:
+        """Update epsilon and, every ``target_update_interval`` env steps, the target networks."""
+        self._n_calls += 1
+        if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
+            polyak_update(self.policy.online_parameters(), self.policy.target_parameters(), self.tau)
+        self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
+        self.logger.record("rollout/exploration_rate", self.exploration_rate)
+
+    # ------------------------------------------------------------------ learning
+    def train(self, gradient_steps: int, batch_size: int = 32) -> None:
+        """Gradient steps on the QMIX TD loss over sampled episodes.
+
+        ``Q_tot(s_t, u_t) = mixer(Q_i(o_i, u_i) for the stored actions u_t, s_t)`` and the target
+        ``r_t + gamma * (1 - terminated_t) * Q_tot_target(s_{t+1}, u*)``, where ``u*`` maximises the
+        online utilities over available actions (double Q). Time-limit cuts are not terminations,
+        so they bootstrap.
+        """
+        self.policy.set_training_mode(True)
+        self._update_learning_rate(self.policy.optimizer)
+        policy = self.policy
+        reward_scale = 1.0 / float(np.sqrt(self.reward_rms.var + 1e-8)) if self.normalize_reward else 1.0
+        losses, q_taken_means, td_abs = [], [], []
+        for _ in range(gradient_steps):
+            batch = self.replay_buffer.sample(batch_size)
+            q = policy.agent_net.forward_sequence(batch.obs)  # (B, T+1, N, A)
+            q_taken = q[:, :-1].gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # (B, T, N)
+            q_tot = policy.mixer(q_taken, batch.state[:, :-1])  # (B, T)
+            with th.no_grad():
+                q_target = policy.agent_net_target.forward_sequence(batch.obs)[:, 1:]  # (B, T, N, A)
+                next_mask = batch.action_mask[:, 1:]
+                chooser = q[:, 1:].detach() if self.double_q else q_target
+                next_actions = masked_argmax(chooser, next_mask)  # (B, T, N)
+                q_next = q_target.gather(-1, next_actions.unsqueeze(-1)).squeeze(-1)  # (B, T, N)
+                q_tot_next = policy.mixer_target(q_next, batch.state[:, 1:])  # (B, T)
+                target = batch.rewards * reward_scale + self.gamma * (1.0 - batch.terminated) * q_tot_next
+            td_error = (q_tot - target) * batch.filled
+            n_filled = batch.filled.sum().clamp(min=1.0)
+            loss = td_error.pow(2).sum() / n_filled
+            policy.optimizer.zero_grad()
+            loss.backward()
+            th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
+            policy.optimizer.step()
+            losses.append(loss.item())
+            q_taken_means.append(((q_taken.mean(-1) * batch.filled).sum() / n_filled).item() / reward_scale)
+            td_abs.append((td_error.abs().sum() / n_filled).item())
+        self._n_updates += gradient_steps
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.logger.record("train/loss", float(np.mean(losses)))
+        self.logger.record("train/q_taken_mean", float(np.mean(q_taken_means)))
+        self.logger.record("train/td_error_abs", float(np.mean(td_abs)))
+        self.logger.record("train/reward_scale", reward_scale)
+
+    # ------------------------------------------------------------------ predicting
+    def predict(  # type: ignore[override]
+        self,
+        observation: dict[str, Any],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray | dict[str, int], np.ndarray | None]:
+        """Joint actions for a batch of adapter observations, or one PettingZoo observation dict.
+
+        :param observation: the adapter's Dict observation, batched ``(n_envs, ...)`` or for one env,
+            or a PettingZoo dict ``{agent: obs}`` for one env.
+        :param state: hidden state ``(n_envs, n_agents, H)`` of a recurrent policy from the last call.
+        :param episode_start: ``(n_envs,)`` True where an episode starts (its hidden state is zeroed).
+        :param deterministic: greedy actions; otherwise epsilon-greedy with the current exploration rate.
+        :return: actions ``(n_envs, n_agents)`` (``{agent: action}`` for a PettingZoo dict) and the next
+            hidden state (``None`` for feed-forward policies).
+        """
+        if not isinstance(observation, dict):
+            raise TypeError(f"QMIX.predict takes the adapter's Dict observation or {{agent: obs}}, got {type(observation).__name__}.")
+        pettingzoo_dict = "obs" not in observation
+        if pettingzoo_dict:
+            observation = self._from_agent_dict(observation)
+        obs, mask = self._obs_tensors(observation)
+        single = obs.dim() == 2
+        if single:
+            obs, mask = obs.unsqueeze(0), mask.unsqueeze(0)
+        hidden = None
+        if self.policy.recurrent:
+            hidden = (
+                th.as_tensor(state, dtype=th.float32, device=self.device)
+                if state is not None
+                else self.policy.agent_net.initial_state(obs.shape[0])
+            )
+            if hidden.dim() == 2:
+                hidden = hidden.unsqueeze(0)
+            if episode_start is not None:
+                starts = th.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=self.device)
+                hidden = hidden * (~starts).float().view(-1, 1, 1)
+        epsilon = 0.0 if deterministic else self.exploration_rate
+        self.policy.set_training_mode(False)
+        with th.no_grad():
+            actions, hidden, _ = self.policy.act(obs, mask, hidden, epsilon)
+        actions_np = actions.cpu().numpy()
+        new_state = hidden.cpu().numpy() if hidden is not None else None
+        if single and new_state is not None:
+            new_state = new_state[0]
+        if pettingzoo_dict:
+            assert self.agent_names is not None
+            return {a: int(actions_np[0, i]) for i, a in enumerate(self.agent_names) if a in observation["present"]}, new_state
+        return (actions_np[0] if single else actions_np), new_state
+
+    def _from_agent_dict(self, agent_obs: dict[str, Any]) -> dict[str, Any]:
+        if self.agent_names is None:
+            raise ValueError("This model does not know its agents' names. Fix: pass the adapter's Dict observation.")
+        unknown = set(agent_obs) - set(self.agent_names)
+        if unknown:
+            raise ValueError(f"Unknown agents {sorted(unknown)}; this model was trained with {self.agent_names}.")
+        n_agents, obs_dim = self.observation_space["obs"].shape  # type: ignore[index]
+        n_actions = int(self.action_space.nvec[0])  # type: ignore[attr-defined]
+        obs = np.zeros((n_agents, obs_dim), dtype=np.float32)
+        mask = np.zeros((n_agents, n_actions), dtype=np.int8)
+        for i, agent in enumerate(self.agent_names):
+            if agent in agent_obs:
+                raw = agent_obs[agent]
+                if isinstance(raw, dict) and "action_mask" in raw:
+                    own = np.asarray(raw["action_mask"], dtype=np.int8).reshape(-1)
+                    mask[i, : own.shape[0]] = own
+                    raw = raw["observation"]
+                else:
+                    mask[i] = 1
+                flat = np.asarray(raw, dtype=np.float32).reshape(-1)
+                obs[i, : flat.shape[0]] = flat
+            else:
+                mask[i, NO_OP] = 1
+        return {"obs": obs, "action_mask": mask, "present": set(agent_obs)}
+
+    # ------------------------------------------------------------------ saving
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "_hidden"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls: type[SelfQMIX],
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: GymEnv | ParallelEnv | str | None = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ) -> SelfQMIX:
+        """Load a saved model; ``env`` may also be a PettingZoo env or an env name.
+
+        :return: the model.
+        """
+        if isinstance(env, str):
+            env = make_ma_vec_env(env)
+        try:
+            return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)  # type: ignore[arg-type]
+        except ValueError as exc:
+            if "spaces do not match" in str(exc):
+                raise ValueError(
+                    f"The env does not match the saved model: {exc}. The agent count, observation size and "
+                    "action count must equal those the model was trained with. Fix: load with env=None to "
+                    "only predict, or pass an env built with the same settings (e.g. the same N)."
+                ) from exc
+            raise
+
+    def learn(
+        self: SelfQMIX,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "QMIX",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfQMIX:
+        """Train for ``total_timesteps`` env steps (one step of one env = one joint transition).
+
+        :return: the trained model.
+        """
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )

@@ -105,6 +105,13 @@ class ParallelEnvAdapter(gym.Env):
         self._env_has_state = isinstance(state_space, spaces.Box)
         if self._env_has_state:
             self._state_dim = int(np.prod(state_space.shape))
+        # mpe2's state() is by definition the concatenation of all agents' observations and costs
+        # as much as observing them again (a third of the env's step time): rebuild it from them.
+        self._state_is_concat = (
+            type(parallel_env.unwrapped).__module__.startswith("mpe2.")
+            and not self.heterogeneous
+            and self._state_dim == self.n_agents * self.obs_dim
+        )
 
         self.observation_space = spaces.Dict(
             {
@@ -149,7 +156,7 @@ class ParallelEnvAdapter(gym.Env):
             if self._terminated[i] or agent not in raw_obs:
                 mask[i] = 0
                 mask[i, NO_OP] = 1
-        if self._env_has_state:
+        if self._env_has_state and not self._state_is_concat:
             state = np.asarray(self.parallel_env.state(), dtype=np.float32).reshape(-1)
         else:
             state = obs.reshape(-1).copy()

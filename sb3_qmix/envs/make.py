@@ -10,9 +10,10 @@ from typing import Any
 
 from pettingzoo.utils.env import AECEnv, ParallelEnv
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
 from sb3_qmix.envs.adapter import ParallelEnvAdapter
+from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
 EnvSpec = str | Callable[..., ParallelEnv] | ParallelEnv
 
@@ -93,6 +94,7 @@ def make_ma_vec_env(
     reward_aggregation: str = "sum",
     monitor_dir: str | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
+    vectorized: bool = False,
 ) -> VecEnv:
     """Create a VecEnv of :class:`ParallelEnvAdapter`, modelled on SB3's ``make_vec_env``.
 
@@ -107,10 +109,24 @@ def make_ma_vec_env(
     :param reward_aggregation: ``"sum"`` or ``"mean"`` over agents.
     :param monitor_dir: where ``Monitor`` writes its CSV files (``None``: not written).
     :param vec_env_kwargs: keyword arguments for the VecEnv class.
+    :param vectorized: use the batched numpy :class:`~sb3_qmix.envs.VecSimpleSpread` (same spaces,
+        physics and rewards as mpe2, all envs stepped at once) instead of one PettingZoo env per slot.
+        Only for ``"simple_spread_v3"``.
     :return: the VecEnv.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
+    if vectorized:
+        if env != "simple_spread_v3":
+            raise ValueError(
+                f"vectorized=True is only available for 'simple_spread_v3', got {env!r}. "
+                "Fix: drop vectorized=True to step the PettingZoo env itself."
+            )
+        kwargs = dict(env_kwargs or {})
+        if kwargs.pop("continuous_actions", False):
+            raise ValueError("VecSimpleSpread has discrete actions only. Fix: drop continuous_actions=True.")
+        vec = VecSimpleSpread(n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, **kwargs)
+        return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
     if isinstance(env, (ParallelEnv, AECEnv)) and n_envs > 1:
         raise ValueError("A ready env instance can fill only one slot. Fix: pass its name or factory for n_envs > 1.")
     factory = env if isinstance(env, (ParallelEnv, AECEnv)) else env_factory(env)

@@ -128,6 +128,7 @@ class VecSimpleSpread(VecEnv):
         self.n_actions = _N_ACTIONS
         self.local_ratio = float(local_ratio)
         self.max_cycles = int(max_cycles)
+        self.max_episode_length = self.max_cycles  # read by QMIX to size its episode buffer
         self.reward_aggregation = reward_aggregation
         self.possible_agents = [f"agent_{i}" for i in range(N)]
         # [vel 2, pos 2, landmarks 2N, other agents 2(N-1), comm 2(N-1)]

@@ -123,6 +123,44 @@ class RnnAgent(AgentNetwork):
         return q, new_hidden.view(B, self.n_agents, self.state_size)
 
 
+class EntityAttentionBlock(nn.Module):
+    """One post-norm Transformer encoder block over a handful of entity tokens.
+
+    Written out (not ``nn.TransformerEncoderLayer``) so the last block can compute only the
+    first token's output, which is all the Q head reads: exact, and it removes the ``L x L``
+    attention and the feed-forward on the other tokens (``benchmarks/attention.py``).
+
+    :param embed_dim: token width.
+    :param n_heads: attention heads (must divide ``embed_dim``).
+    """
+
+    def __init__(self, embed_dim: int, n_heads: int) -> None:
+        super().__init__()
+        if embed_dim % n_heads:
+            raise ValueError(f"embed_dim={embed_dim} must be divisible by n_heads={n_heads}.")
+        self.n_heads, self.head_dim = n_heads, embed_dim // n_heads
+        self.qkv = nn.Linear(embed_dim, 3 * embed_dim)
+        self.out = nn.Linear(embed_dim, embed_dim)
+        self.norm1, self.norm2 = nn.LayerNorm(embed_dim), nn.LayerNorm(embed_dim)
+        self.ff = nn.Sequential(nn.Linear(embed_dim, 2 * embed_dim), nn.ReLU(), nn.Linear(2 * embed_dim, embed_dim))
+
+    def forward(self, x: th.Tensor, first_only: bool = False) -> th.Tensor:
+        """
+        :param x: ``(M, n_tokens, embed_dim)``; attention mixes tokens within a row only.
+        :param first_only: return only the first token's output, ``(M, 1, embed_dim)``.
+        :return: ``(M, n_tokens, embed_dim)``, or ``(M, 1, embed_dim)`` with ``first_only``.
+        """
+        M, L, E = x.shape
+        H, d = self.n_heads, self.head_dim
+        q, k, v = self.qkv(x).view(M, L, 3, H, d).unbind(2)  # each (M, L, H, d)
+        if first_only:
+            q, x = q[:, :1], x[:, :1]
+        scores = th.einsum("mqhd,mkhd->mhqk", q, k) * d**-0.5  # (M, H, Lq, L)
+        attended = th.einsum("mhqk,mkhd->mqhd", th.softmax(scores, dim=-1), v).reshape(M, -1, E)
+        x = self.norm1(x + self.out(attended))
+        return self.norm2(x + self.ff(x))
+
+
 class AttnAgent(AgentNetwork):
     """Self-attention over the entity tokens of each agent's *own* observation (TransfQMIX-style).
 
@@ -155,10 +193,7 @@ class AttnAgent(AgentNetwork):
         self.padded_dim = max(layout_size(self.layout), obs_dim)
         self.embeds = nn.ModuleList(nn.Linear(size, embed_dim) for _, _, size in self.layout)
         self.id_embed = nn.Linear(n_agents, embed_dim)
-        layer = nn.TransformerEncoderLayer(
-            embed_dim, n_heads, dim_feedforward=2 * embed_dim, dropout=0.0, batch_first=True
-        )
-        self.encoder = nn.TransformerEncoder(layer, n_layers, enable_nested_tensor=False)
+        self.encoder = nn.Sequential(*(EntityAttentionBlock(embed_dim, n_heads) for _ in range(n_layers)))
         self.head = nn.Sequential(nn.Linear(embed_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, n_actions))
 
     def tokens(self, obs: th.Tensor) -> th.Tensor:
@@ -177,6 +212,7 @@ class AttnAgent(AgentNetwork):
         flat = obs.reshape(B * self.n_agents, self.obs_dim)  # each (env, agent) row is its own sequence
         ids = self.id_embed(self.agent_ids).repeat(B, 1).unsqueeze(1)  # (B*N, 1, E)
         x = th.cat([ids, self.tokens(flat)], dim=1)  # (B*N, 1 + n_entities, E)
-        x = self.encoder(x)
+        for i, block in enumerate(self.encoder):
+            x = block(x, first_only=i == len(self.encoder) - 1)
         q = self.head(x[:, 0]).view(B, self.n_agents, self.n_actions)
         return q, hidden

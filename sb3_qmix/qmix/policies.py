@@ -33,8 +33,9 @@ def random_available(mask: th.Tensor, generator: th.Generator | None = None) -> 
     :param generator: torch generator for reproducibility.
     :return: ``(...)`` int64 actions.
     """
-    probs = mask.reshape(-1, mask.shape[-1]).float()
-    return th.multinomial(probs, 1, generator=generator).view(mask.shape[:-1])
+    # argmax of uniform noise over the available entries: uniform among them, cheaper than multinomial.
+    noise = th.rand(mask.shape, generator=generator, device=mask.device)
+    return noise.masked_fill(~mask, -1.0).argmax(dim=-1)
 
 
 class QMIXPolicy(BasePolicy):
@@ -92,6 +93,12 @@ class QMIXPolicy(BasePolicy):
         self.mixer_target.train(False)
         params = list(self.agent_net.parameters()) + list(self.mixer.parameters())
         self.optimizer = self.optimizer_class(params, lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    def set_training_mode(self, mode: bool) -> None:
+        """Train/eval mode of the online networks (the targets always stay in eval mode)."""
+        self.agent_net.train(mode)
+        self.mixer.train(mode)
+        self.training = mode
 
     def make_agent(self) -> AgentNetwork:
         """Build one agent network of this policy's class."""

@@ -140,8 +140,8 @@ class QMIX(OffPolicyAlgorithm):
             train_freq,
             gradient_steps,
             replay_buffer_class=EpisodeReplayBuffer,
-            replay_buffer_kwargs=replay_buffer_kwargs,
-            policy_kwargs=policy_kwargs,
+            replay_buffer_kwargs=dict(replay_buffer_kwargs or {}),
+            policy_kwargs=dict(policy_kwargs or {}),  # copied: _setup_model adds entries
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             verbose=verbose,
@@ -202,6 +202,11 @@ class QMIX(OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         self._check_spaces()
+        if self._vec_normalize_env is not None:
+            raise TypeError(
+                "VecNormalize is not supported: it cannot normalise the team Dict observation consistently. "
+                "Fix: remove VecNormalize; QMIX(normalize_reward=True) scales rewards itself."
+            )
         if self.max_episode_length is None:
             self.max_episode_length = self._env_attr("max_episode_length") or DEFAULT_EPISODE_LENGTH
         if self.agent_names is None:
@@ -270,8 +275,20 @@ class QMIX(OffPolicyAlgorithm):
         dones: np.ndarray,
         infos: list[dict[str, Any]],
     ) -> None:
+        # SB3's version deep-copies every observation; the buffer copies into its own arrays anyway,
+        # so only the envs that just finished need their next observation swapped for the terminal one.
+        assert isinstance(new_obs, dict) and isinstance(self._last_obs, dict)
         self.reward_rms.update(np.asarray(reward, dtype=np.float64))
-        super()._store_transition(replay_buffer, buffer_action, new_obs, reward, dones, infos)
+        next_obs = new_obs
+        if dones.any():
+            next_obs = {key: value.copy() for key, value in new_obs.items()}
+            for i in np.flatnonzero(dones):
+                terminal = infos[i].get("terminal_observation")
+                if terminal is not None:
+                    for key in next_obs:
+                        next_obs[key][i] = terminal[key]
+        replay_buffer.add(self._last_obs, next_obs, buffer_action, reward, dones, infos)  # type: ignore[arg-type]
+        self._last_obs = new_obs
         if self._hidden is not None and dones.any():
             self._hidden[th.as_tensor(dones, device=self.device)] = 0.0  # new episode, fresh memory
 

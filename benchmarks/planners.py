@@ -1,0 +1,136 @@
+"""Scripted planners driving mpe2 ``simple_spread_v3``: team return, collisions, planning time.
+
+Every policy plays the same seeded episodes (seed = episode index). Team return is the sum
+over agents of the per-agent rewards over an episode (``local_ratio=0.5``). Collisions are
+agent pairs closer than the sum of their sizes after each step (mpe2's ``is_collision``, as
+in ``benchmark_data``, but each pair counted once), summed over the episode.
+
+Planning time is the mean wall time of one ``predict`` call on a batch of ``--timing-envs``
+envs, over observations recorded while the planner itself plays.
+
+Usage::
+
+    python benchmarks/planners.py --episodes 100
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from collections.abc import Callable
+from itertools import combinations
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+from mpe2 import simple_spread_v3  # noqa: E402
+
+from sb3_qmix.planners import AStarPlanner, BasePlanner, HungarianPlanner  # noqa: E402
+
+Policy = Callable[[np.ndarray, np.random.Generator], np.ndarray]  # (1, N, obs_dim) -> (N,)
+
+
+def planner_policy(planner: BasePlanner) -> Policy:
+    """:return: a policy that asks ``planner`` for the joint action"""
+    return lambda obs, rng: planner.predict({"obs": obs})[0][0]
+
+
+def random_policy(obs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """:return: uniform random actions"""
+    return np.asarray(rng.integers(0, 5, obs.shape[1]))
+
+
+def evaluate(policy: Policy, episodes: int, n_agents: int, max_cycles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Play seeded episodes of the real environment.
+
+    :param policy: maps stacked observations (1, N, obs_dim) and an rng to N actions
+    :param episodes: number of episodes (seeds 0 .. episodes - 1)
+    :param n_agents: ``N`` of simple_spread
+    :param max_cycles: episode length
+    :return: team return and collision count per episode, each shape (episodes,)
+    """
+    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=max_cycles, local_ratio=0.5)
+    returns, collisions = np.zeros(episodes), np.zeros(episodes)
+    for ep in range(episodes):
+        obs, _ = env.reset(seed=ep)
+        rng = np.random.default_rng(ep)
+        agents = env.possible_agents
+        while env.agents:
+            actions = policy(np.stack([obs[a] for a in agents])[None], rng)
+            obs, rewards, _, _, _ = env.step({a: int(actions[i]) for i, a in enumerate(agents)})
+            returns[ep] += sum(rewards.values())
+            world = env.unwrapped.world
+            collisions[ep] += sum(
+                float(np.linalg.norm(a.state.p_pos - b.state.p_pos) < a.size + b.size)
+                for a, b in combinations(world.agents, 2)
+            )
+    env.close()
+    return returns, collisions
+
+
+def planning_time_ms(planner: BasePlanner, n_envs: int, n_agents: int, max_cycles: int, episodes: int = 4) -> float:
+    """Mean milliseconds per ``predict`` on a batch of ``n_envs`` envs.
+
+    :param planner: the planner to time
+    :param n_envs: batch size
+    :param n_agents: ``N`` of simple_spread
+    :param max_cycles: episode length
+    :param episodes: batched episodes to record observations from
+    :return: milliseconds per call
+    """
+    envs = [simple_spread_v3.parallel_env(N=n_agents, max_cycles=max_cycles) for _ in range(n_envs)]
+    batches = []
+    for ep in range(episodes):
+        obs = [env.reset(seed=1000 + ep * n_envs + i)[0] for i, env in enumerate(envs)]
+        for _ in range(max_cycles):
+            batch = np.stack([np.stack([o[a] for a in env.possible_agents]) for o, env in zip(obs, envs, strict=True)])
+            batches.append(batch)  # (n_envs, N, obs_dim)
+            actions = planner.predict({"obs": batch})[0]
+            obs = [
+                env.step({a: int(actions[i, j]) for j, a in enumerate(env.possible_agents)})[0] for i, env in enumerate(envs)
+            ]
+    planner.predict({"obs": batches[0]})  # warm-up
+    start = time.perf_counter()
+    for batch in batches:
+        planner.predict({"obs": batch})
+    return (time.perf_counter() - start) / len(batches) * 1e3
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--n-agents", type=int, default=3)
+    parser.add_argument("--max-cycles", type=int, default=25)
+    parser.add_argument("--timing-envs", type=int, default=8)
+    args = parser.parse_args()
+
+    planners: dict[str, BasePlanner] = {
+        "Hungarian, no velocity lead": HungarianPlanner(velocity_lead=False),
+        "Hungarian, velocity lead": HungarianPlanner(velocity_lead=True),
+        "A* (prioritised space-time)": AStarPlanner(),
+    }
+    policies: dict[str, tuple[Policy, BasePlanner | None]] = {"random": (random_policy, None)}
+    policies.update({name: (planner_policy(planner), planner) for name, planner in planners.items()})
+
+    print(
+        f"simple_spread_v3 N={args.n_agents} max_cycles={args.max_cycles} local_ratio=0.5, "
+        f"{args.episodes} episodes (seeds 0..{args.episodes - 1}); {platform.processor() or platform.machine()}, "
+        f"{os.cpu_count()} cores\n"
+    )
+    timing_header = f"predict ms ({args.timing_envs} envs x {args.n_agents} agents)"
+    print(f"| policy | team return (mean ± std) | collisions / episode | {timing_header} |")
+    print("|---|---|---|---|")
+    for name, (policy, maybe_planner) in policies.items():
+        returns, collisions = evaluate(policy, args.episodes, args.n_agents, args.max_cycles)
+        timing = "-"
+        if maybe_planner is not None:
+            timing = f"{planning_time_ms(maybe_planner, args.timing_envs, args.n_agents, args.max_cycles):.2f}"
+        print(f"| {name} | {returns.mean():.2f} ± {returns.std():.2f} | {collisions.mean():.2f} | {timing} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()

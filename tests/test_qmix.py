@@ -1,0 +1,216 @@
+"""QMIX in SB3 conventions: construction, predict, save/load, callbacks, multi-env, logging, errors."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch as th
+from mpe2 import simple_spread_v3
+from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.vec_env import SubprocVecEnv
+from toy_envs import HeteroEnv
+
+from sb3_qmix import QMIX
+from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, make_ma_vec_env
+from sb3_qmix.qmix.mixers import QMixer
+
+TINY = dict(hidden_dim=16)
+FAST = dict(learning_starts=50, batch_size=4, buffer_size=1_000, target_update_interval=50, policy_kwargs=TINY)
+
+
+def spread(n_envs: int = 1, seed: int = 0, **kwargs):
+    return make_ma_vec_env("simple_spread_v3", n_envs=n_envs, seed=seed, env_kwargs=dict(N=2, max_cycles=10), **kwargs)
+
+
+@pytest.mark.parametrize("policy", ["MlpPolicy", "RnnPolicy", "AttnPolicy"])
+def test_learn_runs_and_logs_on_simple_spread(policy, tmp_path):
+    model = QMIX(policy, spread(), tensorboard_log=str(tmp_path), seed=0, **FAST)
+    model.learn(300, progress_bar=True)
+    values = model.logger.name_to_value
+    assert model.num_timesteps == 300
+    for key in ("train/loss", "train/q_taken_mean", "train/td_error_abs"):
+        assert key in values and np.isfinite(values[key])
+    assert 0.0 < model.exploration_rate < 1.0
+    assert any(f.startswith("QMIX_") for f in os.listdir(tmp_path)), "TensorBoard run folder written"
+
+
+def test_accepts_name_parallel_env_adapter_and_vec_env():
+    for env in ("simple_spread_v3", simple_spread_v3.parallel_env(N=2), ParallelEnvAdapter(TwoStepGame()), spread()):
+        model = QMIX("MlpPolicy", env, **FAST)
+        assert model.n_envs == 1
+    model = QMIX("AttnPolicy", "simple_spread_v3", seed=0, **FAST)
+    assert model.policy.agent_net.layout[0] == ("self", 1, 4), "simple_spread's entity layout is used"
+
+
+def test_rejects_bad_inputs():
+    from gymnasium.envs.classic_control import CartPoleEnv
+
+    with pytest.raises((TypeError, AssertionError), match="MultiDiscrete|Dict"):
+        QMIX("MlpPolicy", CartPoleEnv())
+    with pytest.raises(TypeError, match="AEC"):
+        QMIX("MlpPolicy", simple_spread_v3.env())
+    with pytest.raises(ValueError, match="Unknown mixer"):
+        QMIX("MlpPolicy", spread(), mixer="qtran")
+    with pytest.raises(ValueError, match="Unknown policy"):
+        QMIX("CnnPolicy", spread())
+
+
+def test_predict_shapes_dict_and_pettingzoo_inputs():
+    model = QMIX("MlpPolicy", spread(n_envs=2), **FAST)
+    obs = model.get_env().reset()
+    actions, state = model.predict(obs, deterministic=True)
+    assert actions.shape == (2, 2) and state is None
+    single, _ = model.predict({k: v[0] for k, v in obs.items()}, deterministic=True)
+    np.testing.assert_array_equal(single, actions[0])
+    raw = simple_spread_v3.parallel_env(N=2, max_cycles=10)
+    agent_obs, _ = raw.reset(seed=0)
+    agent_actions, _ = model.predict(agent_obs, deterministic=True)
+    assert set(agent_actions) == set(raw.agents) and all(0 <= a < 5 for a in agent_actions.values())
+    raw.step(agent_actions)
+
+
+def test_predict_respects_action_masks():
+    model = QMIX("MlpPolicy", ParallelEnvAdapter(HeteroEnv()), **FAST)
+    obs = model.get_env().reset()
+    for deterministic in (True, False):
+        model.exploration_rate = 1.0
+        for _ in range(50):
+            actions, _ = model.predict(obs, deterministic=deterministic)
+            assert actions[0, 0] in (0, 1), "agent a has only 2 real actions"
+
+
+def test_recurrent_predict_carries_and_resets_hidden_state():
+    model = QMIX("RnnPolicy", spread(), **FAST)
+    obs = model.get_env().reset()
+    _, h1 = model.predict(obs, deterministic=True)
+    assert h1.shape == (1, 2, 16) and np.abs(h1).sum() > 0
+    _, h2 = model.predict(obs, state=h1, deterministic=True)
+    assert not np.allclose(h1, h2), "the hidden state is carried"
+    _, h_reset = model.predict(obs, state=h2, episode_start=np.array([True]), deterministic=True)
+    np.testing.assert_allclose(h_reset, h1, atol=1e-6), "episode_start zeroes the hidden state"
+    lstm = QMIX("RnnPolicy", spread(), policy_kwargs=dict(hidden_dim=16, rnn_type="lstm"), learning_starts=50)
+    _, h = lstm.predict(obs)
+    assert h.shape == (1, 2, 32), "LSTM carries [h | c]"
+
+
+@pytest.mark.parametrize("policy", ["MlpPolicy", "RnnPolicy", "AttnPolicy"])
+def test_save_load_round_trip_gives_identical_predictions(policy, tmp_path):
+    model = QMIX(policy, spread(), seed=1, **FAST)
+    model.learn(200)
+    obs = model.get_env().reset()
+    before, _ = model.predict(obs, deterministic=True)
+    with th.no_grad():
+        q_before = model.policy.agent_net(th.as_tensor(obs["obs"]))[0]
+    model.save(tmp_path / "model.zip")
+    loaded = QMIX.load(tmp_path / "model.zip", env=spread())
+    after, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_array_equal(before, after)
+    with th.no_grad():
+        np.testing.assert_allclose(loaded.policy.agent_net(th.as_tensor(obs["obs"]))[0], q_before)
+    loaded.learn(100, reset_num_timesteps=False)  # training goes on after loading
+
+    params = model.get_parameters()
+    fresh = QMIX(policy, spread(), seed=2, **FAST)
+    fresh.set_parameters(params)
+    np.testing.assert_array_equal(fresh.predict(obs, deterministic=True)[0], before)
+
+
+def test_loading_into_env_with_other_agent_count_raises(tmp_path):
+    model = QMIX("MlpPolicy", spread(), **FAST)
+    model.save(tmp_path / "m.zip")
+    other = make_ma_vec_env("simple_spread_v3", env_kwargs=dict(N=3, max_cycles=10))
+    with pytest.raises(ValueError, match="agent count"):
+        QMIX.load(tmp_path / "m.zip", env=other)
+
+
+def test_replay_buffer_save_load(tmp_path):
+    model = QMIX("MlpPolicy", spread(), **FAST)
+    model.learn(100)
+    size = model.replay_buffer.size()
+    assert size == 100
+    model.save_replay_buffer(tmp_path / "buffer.pkl")
+    model2 = QMIX("MlpPolicy", spread(), **FAST)
+    model2.load_replay_buffer(tmp_path / "buffer.pkl")
+    assert model2.replay_buffer.size() == size
+    np.testing.assert_array_equal(model2.replay_buffer.actions, model.replay_buffer.actions)
+
+
+def test_same_seed_same_run():
+    def run(seed):
+        model = QMIX("RnnPolicy", spread(seed=seed), seed=seed, **FAST)
+        model.learn(300)
+        buf = model.replay_buffer
+        return buf.actions.sum(), buf.rewards.sum()
+
+    assert run(3) == run(3)
+    assert run(3) != run(4)
+
+
+def test_eval_and_checkpoint_callbacks_work_and_eval_stays_out_of_buffer(tmp_path):
+    model = QMIX("MlpPolicy", spread(), **FAST)
+    eval_cb = EvalCallback(spread(seed=99), n_eval_episodes=3, eval_freq=100, log_path=str(tmp_path), verbose=0)
+    ckpt_cb = CheckpointCallback(save_freq=150, save_path=str(tmp_path / "ckpt"), name_prefix="qmix")
+    model.learn(300, callback=[eval_cb, ckpt_cb])
+    assert len(eval_cb.evaluations_results) == 3
+    assert sorted(os.listdir(tmp_path / "ckpt")) == ["qmix_150_steps.zip", "qmix_300_steps.zip"]
+    assert model.replay_buffer.size() == 300, "evaluation episodes must not enter the replay buffer"
+
+
+@pytest.mark.parametrize("vec_env_cls", [None, SubprocVecEnv])
+def test_multi_env_training(vec_env_cls):
+    env = spread(n_envs=4, vec_env_cls=vec_env_cls)
+    try:
+        model = QMIX("RnnPolicy", env, **FAST)
+        model.learn(400)
+        assert model.num_timesteps == 400
+        assert model.replay_buffer.n_complete() == 40  # 10-step episodes
+        assert model.replay_buffer.lengths[model.replay_buffer.complete].tolist() == [10] * 40
+        # Episodic train_freq becomes vector steps with the same update-to-data ratio.
+        assert model.train_freq.frequency == 10 and model.gradient_steps == 4
+        mean_return, _ = evaluate_policy(model, env, n_eval_episodes=4)
+        assert np.isfinite(mean_return)
+    finally:
+        env.close()
+
+
+def test_heterogeneous_env_trains_with_masks():
+    model = QMIX("MlpPolicy", ParallelEnvAdapter(HeteroEnv(a_steps=2, limit=4)), **FAST)
+    model.learn(200)
+    buf = model.replay_buffer
+    done_slots = np.flatnonzero(buf.complete)
+    # After agent `a` terminates (step 2) its stored actions are the no-op only.
+    assert (buf.actions[done_slots, 2:4, 0] == 0).all()
+    assert (buf.actions[done_slots, :2, 0] <= 1).all(), "padded actions never taken"
+    assert (buf.terminated[done_slots, 3] == 0).all(), "b's time limit is not a termination"
+
+
+def test_mixer_is_monotonic_in_agent_utilities():
+    mixer = QMixer(n_agents=3, state_dim=6)
+    qs = th.randn(64, 3, requires_grad=True)
+    mixer(qs, th.randn(64, 6)).sum().backward()
+    assert (qs.grad >= 0).all()
+
+
+def test_attention_does_not_mix_minibatch_rows():
+    # The paper's code ran attention across the minibatch axis; rows must be independent.
+    model = QMIX("AttnPolicy", spread(), **FAST)
+    net = model.policy.agent_net
+    obs = th.randn(8, 2, 12)
+    with th.no_grad():
+        full, _ = net(obs)
+        single, _ = net(obs[3:4])
+        permuted, _ = net(obs.flip(0))
+    th.testing.assert_close(full[3:4], single)
+    th.testing.assert_close(full.flip(0), permuted)
+
+
+def test_recurrent_sequences_do_not_mix_minibatch_rows():
+    model = QMIX("RnnPolicy", spread(), **FAST)
+    obs = th.randn(5, 7, 2, 12)  # (B, T, N, obs_dim)
+    with th.no_grad():
+        full = model.policy.agent_net.forward_sequence(obs)
+        one = model.policy.agent_net.forward_sequence(obs[2:3])
+    th.testing.assert_close(full[2:3], one)

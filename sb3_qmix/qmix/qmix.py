@@ -66,6 +66,7 @@ class QMIX(OffPolicyAlgorithm):
     :param double_q: pick next actions with the online network, evaluate them with the target.
     :param normalize_reward: divide rewards by their running std in the TD target (EPyMARL
         standardises rewards); predictions and logged returns stay in env units.
+    :param td_lambda: TD(lambda) targets over the sampled episodes (0: one-step; pymarl2 uses ~0.6).
     :param max_episode_length: buffer slot length; read from the env's time limit when ``None``.
     :param n_envs: number of envs when ``env`` is a name (ignored otherwise).
     :param env_kwargs: keyword arguments for the env when ``env`` is a name.
@@ -107,6 +108,7 @@ class QMIX(OffPolicyAlgorithm):
         mixer: str = "qmix",
         double_q: bool = True,
         normalize_reward: bool = True,
+        td_lambda: float = 0.0,
         max_episode_length: int | None = None,
         n_envs: int = 1,
         env_kwargs: dict[str, Any] | None = None,
@@ -159,6 +161,9 @@ class QMIX(OffPolicyAlgorithm):
         self.mixer = mixer
         self.double_q = double_q
         self.normalize_reward = normalize_reward
+        if not 0.0 <= td_lambda <= 1.0:
+            raise ValueError(f"td_lambda must be in [0, 1], got {td_lambda}.")
+        self.td_lambda = td_lambda
         self.max_episode_length = max_episode_length
         self.exploration_rate = exploration_initial_eps
         self._n_calls = 0
@@ -326,7 +331,7 @@ class QMIX(OffPolicyAlgorithm):
                 next_actions = masked_argmax(chooser, next_mask)  # (B, T, N)
                 q_next = q_target.gather(-1, next_actions.unsqueeze(-1)).squeeze(-1)  # (B, T, N)
                 q_tot_next = policy.mixer_target(q_next, batch.state[:, 1:])  # (B, T)
-                target = batch.rewards * reward_scale + self.gamma * (1.0 - batch.terminated) * q_tot_next
+                target = self._td_targets(batch.rewards * reward_scale, batch.terminated, batch.filled, q_tot_next)
             td_error = (q_tot - target) * batch.filled
             n_filled = batch.filled.sum().clamp(min=1.0)
             loss = td_error.pow(2).sum() / n_filled
@@ -343,6 +348,27 @@ class QMIX(OffPolicyAlgorithm):
         self.logger.record("train/q_taken_mean", float(np.mean(q_taken_means)))
         self.logger.record("train/td_error_abs", float(np.mean(td_abs)))
         self.logger.record("train/reward_scale", reward_scale)
+
+    def _td_targets(self, rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor) -> th.Tensor:
+        """One-step or TD(lambda) targets over ``(B, T)`` episodes.
+
+        ``G_t = r_t + gamma * (1 - terminated_t) * ((1 - lambda) * Q_next_t + lambda * G_{t+1})``, where
+        the last filled step of a slot bootstraps from ``Q_next`` alone (pymarl2's TD(lambda)).
+        """
+        not_done = 1.0 - terminated
+        if self.td_lambda == 0.0:
+            return rewards + self.gamma * not_done * q_next
+        targets = th.zeros_like(rewards)
+        next_return = q_next[:, -1]
+        for t in range(rewards.shape[1] - 1, -1, -1):
+            # Beyond the episode (padding) the lambda-return has no successor: use Q_next there.
+            has_next = filled[:, t + 1] if t + 1 < rewards.shape[1] else th.zeros_like(rewards[:, t])
+            blended = (1 - self.td_lambda) * q_next[:, t] + self.td_lambda * (
+                has_next * next_return + (1 - has_next) * q_next[:, t]
+            )
+            targets[:, t] = rewards[:, t] + self.gamma * not_done[:, t] * blended
+            next_return = targets[:, t]
+        return targets
 
     # ------------------------------------------------------------------ predicting
     def predict(  # type: ignore[override]

@@ -10,11 +10,11 @@ import torch as th
 from mpe2 import simple_spread_v3
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
-from stable_baselines3.common.vec_env import SubprocVecEnv
+from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 from toy_envs import HeteroEnv
 
 from sb3_qmix import QMIX
-from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, make_ma_vec_env
+from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, VecSimpleSpread, make_ma_vec_env
 from sb3_qmix.qmix.mixers import QMixer
 
 TINY = dict(hidden_dim=16)
@@ -38,11 +38,15 @@ def test_learn_runs_and_logs_on_simple_spread(policy, tmp_path):
 
 
 def test_accepts_name_parallel_env_adapter_and_vec_env():
-    for env in ("simple_spread_v3", simple_spread_v3.parallel_env(N=2), ParallelEnvAdapter(TwoStepGame()), spread()):
+    for env in (simple_spread_v3.parallel_env(N=2), ParallelEnvAdapter(TwoStepGame()), spread(), "two_step_v0"):
         model = QMIX("MlpPolicy", env, **FAST)
         assert model.n_envs == 1
     model = QMIX("AttnPolicy", "simple_spread_v3", seed=0, **FAST)
+    assert isinstance(model.get_env(), VecMonitor) and isinstance(model.get_env().venv, VecSimpleSpread)
+    assert model.n_envs == 8, "a simple_spread name gets the vectorized env with 8 worlds"
     assert model.policy.agent_net.layout[0] == ("self", 1, 4), "simple_spread's entity layout is used"
+    model = QMIX("MlpPolicy", "simple_spread_v3", vectorized=False, **FAST)
+    assert isinstance(model.get_env(), DummyVecEnv) and model.n_envs == 1
 
 
 def test_rejects_bad_inputs():
@@ -214,3 +218,33 @@ def test_recurrent_sequences_do_not_mix_minibatch_rows():
         full = model.policy.agent_net.forward_sequence(obs)
         one = model.policy.agent_net.forward_sequence(obs[2:3])
     th.testing.assert_close(full[2:3], one)
+
+
+def test_td_lambda_targets_match_hand_computation():
+    model = QMIX("MlpPolicy", "two_step_v0", td_lambda=0.5, gamma=0.9)
+    rewards = th.tensor([[1.0, 2.0, 3.0], [1.0, 0.0, 0.0]])
+    terminated = th.tensor([[0.0, 0.0, 1.0], [0.0, 0.0, 0.0]])
+    filled = th.tensor([[1.0, 1.0, 1.0], [1.0, 0.0, 0.0]])
+    q_next = th.tensor([[10.0, 20.0, 30.0], [5.0, 7.0, 7.0]])
+    targets = model._td_targets(rewards, terminated, filled, q_next)
+    # Row 0: G2 = 3 (terminal); G1 = 2 + .9 * (.5 * 20 + .5 * 3); G0 = 1 + .9 * (.5 * 10 + .5 * G1).
+    g1 = 2 + 0.9 * (0.5 * 20 + 0.5 * 3)
+    th.testing.assert_close(targets[0], th.tensor([1 + 0.9 * (0.5 * 10 + 0.5 * g1), g1, 3.0]))
+    # Row 1 ends after one step (a time-limit cut): it bootstraps from Q_next alone.
+    assert targets[1, 0].item() == pytest.approx(1 + 0.9 * 5)
+    one_step = QMIX("MlpPolicy", "two_step_v0", gamma=0.9)._td_targets(rewards, terminated, filled, q_next)
+    th.testing.assert_close(one_step, rewards + 0.9 * (1 - terminated) * q_next)
+    with pytest.raises(ValueError, match="td_lambda"):
+        QMIX("MlpPolicy", "two_step_v0", td_lambda=1.5)
+
+
+def test_truncated_episodes_bootstrap_and_terminated_do_not():
+    model = QMIX("MlpPolicy", spread(), **FAST)
+    model.learn(100)
+    buf = model.replay_buffer
+    done = np.flatnonzero(buf.complete)
+    assert (buf.terminated[done] == 0).all(), "simple_spread only hits time limits: never terminal"
+    two_step = QMIX("MlpPolicy", "two_step_v0", learning_starts=10)
+    two_step.learn(20)
+    slots = np.flatnonzero(two_step.replay_buffer.complete)
+    np.testing.assert_array_equal(two_step.replay_buffer.terminated[slots, 1], 1.0)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import pytest
+import torch as th
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_qmix import QMIX
@@ -11,6 +12,10 @@ from sb3_qmix.envs.two_step import OPTIMAL_RETURN, VDN_RETURN
 
 
 def train_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> float:
+    return fit_two_step(policy, mixer, seed, steps)[1]
+
+
+def fit_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> tuple[QMIX, float]:
     env = make_ma_vec_env("two_step_v0", seed=seed)
     model = QMIX(
         policy,
@@ -28,12 +33,29 @@ def train_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> fl
     )
     model.learn(steps)
     mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2, deterministic=True)
-    return mean_return
+    return model, mean_return
 
 
 @pytest.mark.parametrize("policy", ["MlpPolicy", "RnnPolicy", "AttnPolicy"])
 def test_qmix_learns_the_optimal_joint_policy(policy):
     assert train_two_step(policy, "qmix", seed=0) == OPTIMAL_RETURN
+
+
+def test_td_target_uses_the_stored_actions():
+    # The paper's code used max over actions in the TD loss, which makes every joint action of
+    # state 2B look worth 8. Fitting the stored actions recovers the payoff matrix instead.
+    model, _ = fit_two_step("MlpPolicy", "qmix", seed=0)
+    state_2b = th.tensor([[0.0, 0.0, 1.0]])
+    obs = state_2b.expand(2, 3).unsqueeze(0)  # (1, n_agents, obs_dim)
+    with th.no_grad():
+        q, _ = model.policy.agent_net(obs)
+        q_tot = {
+            (a0, a1): model.policy.mixer(th.stack([q[0, 0, a0], q[0, 1, a1]]).view(1, 2), state_2b).item()
+            for a0 in (0, 1)
+            for a1 in (0, 1)
+        }
+    assert q_tot[(1, 1)] == pytest.approx(8.0, abs=0.5)
+    assert q_tot[(0, 0)] < 4.0, q_tot
 
 
 @pytest.mark.parametrize("policy", ["MlpPolicy", "RnnPolicy", "AttnPolicy"])

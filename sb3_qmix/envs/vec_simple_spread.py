@@ -151,6 +151,8 @@ class VecSimpleSpread(VecEnv):
         action_space = spaces.MultiDiscrete([_N_ACTIONS] * N)
         self.render_mode = None  # read by VecEnv.__init__ through get_attr
         super().__init__(n_envs, observation_space, action_space)
+        # VecEnv.__init__ replaces `metadata`; the name lets planners find their task adapter (get_task).
+        self.metadata = {**self.metadata, "name": "simple_spread_v3"}
 
         E = n_envs
         self._rngs = [seeding.np_random(None if seed is None else seed + i)[0] for i in range(E)]

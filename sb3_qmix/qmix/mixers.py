@@ -50,13 +50,13 @@ class QMixer(nn.Module):
         :return: ``(...)`` team values.
         """
         lead = agent_qs.shape[:-1]
-        qs = agent_qs.reshape(-1, 1, self.n_agents)  # (M, 1, n_agents)
+        qs = agent_qs.reshape(-1, self.n_agents, 1)  # (M, n_agents, 1)
         s = state.reshape(-1, state.shape[-1])  # (M, state_dim)
         w1 = self.hyper_w1(s).abs().view(-1, self.n_agents, self.embed_dim)  # (M, n_agents, embed)
-        b1 = self.hyper_b1(s).view(-1, 1, self.embed_dim)
-        hidden = F.elu(th.bmm(qs, w1) + b1)  # (M, 1, embed)
-        w2 = self.hyper_w2(s).abs().view(-1, self.embed_dim, 1)
-        q_tot = th.bmm(hidden, w2).view(-1) + self.hyper_b2(s).view(-1)  # (M,)
+        # Broadcast-and-sum instead of bmm: a batch of 1 x n_agents matrices is overhead-bound in bmm.
+        hidden = F.elu((qs * w1).sum(dim=1) + self.hyper_b1(s))  # (M, embed)
+        w2 = self.hyper_w2(s).abs()  # (M, embed)
+        q_tot = (hidden * w2).sum(dim=1) + self.hyper_b2(s).squeeze(-1)  # (M,)
         return q_tot.view(lead)
 
 

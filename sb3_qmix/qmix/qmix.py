@@ -27,6 +27,7 @@ from sb3_qmix.qmix.policies import AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy,
 SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
 
 DEFAULT_EPISODE_LENGTH = 100  # slot length when the env declares no time limit
+DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when QMIX builds VecSimpleSpread from a name
 
 
 def _is_pettingzoo(env: Any) -> bool:
@@ -68,8 +69,11 @@ class QMIX(OffPolicyAlgorithm):
         standardises rewards); predictions and logged returns stay in env units.
     :param td_lambda: TD(lambda) targets over the sampled episodes (0: one-step; pymarl2 uses ~0.6).
     :param max_episode_length: buffer slot length; read from the env's time limit when ``None``.
-    :param n_envs: number of envs when ``env`` is a name (ignored otherwise).
+    :param n_envs: number of envs when ``env`` is a name (ignored otherwise); default 8 for the
+        vectorized simple_spread, else 1.
     :param env_kwargs: keyword arguments for the env when ``env`` is a name.
+    :param vectorized: when ``env`` is a name, use :class:`~sb3_qmix.envs.VecSimpleSpread` (default
+        for ``"simple_spread_v3"``: same dynamics as mpe2, verified step by step, ~40x faster).
     :param replay_buffer_kwargs: extra keyword arguments for the replay buffer.
     :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean``.
     :param tensorboard_log: TensorBoard log folder.
@@ -110,8 +114,9 @@ class QMIX(OffPolicyAlgorithm):
         normalize_reward: bool = True,
         td_lambda: float = 0.0,
         max_episode_length: int | None = None,
-        n_envs: int = 1,
+        n_envs: int | None = None,
         env_kwargs: dict[str, Any] | None = None,
+        vectorized: bool | None = None,
         replay_buffer_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -122,7 +127,10 @@ class QMIX(OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         if isinstance(env, str):
-            env = make_ma_vec_env(env, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs)
+            if vectorized is None:  # the batched port is verified against mpe2 step by step
+                vectorized = env == "simple_spread_v3"
+            n_envs = n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
+            env = make_ma_vec_env(env, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vectorized=vectorized)
         if mixer not in ("qmix", "vdn"):
             raise ValueError(f"Unknown mixer {mixer!r}. Fix: use 'qmix' or 'vdn'.")
         if isinstance(policy, str):

@@ -26,6 +26,7 @@ class EpisodeBatch(NamedTuple):
     filled: th.Tensor  # (B, T) 1.0 on real steps, 0.0 on padding
     expert: th.Tensor  # (B, T) 1.0 where an expert chose the joint action
     indices: np.ndarray  # (B,) buffer slots sampled
+    bootstrap: th.Tensor | None = None  # (B, K) per-episode weights of K ensemble members (None: no ensemble)
 
 
 class EpisodeReplayBuffer(ReplayBuffer):
@@ -46,6 +47,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
     :param max_episode_length: steps per slot.
     :param optimize_memory_usage: unused (accepted for SB3 compatibility).
     :param handle_timeout_termination: treat ``TimeLimit.truncated`` as a cut, not an end (bootstrap).
+    :param n_bootstrap: number of ensemble members that each get a ``Poisson(1)`` weight per stored
+        episode, drawn once when the episode's slot is opened (0: none). Fixed per episode, as
+        Bootstrapped DQN fixes its masks, so each member trains on its own resample of the data.
     """
 
     def __init__(
@@ -58,6 +62,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         max_episode_length: int = 25,
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
+        n_bootstrap: int = 0,
     ) -> None:
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if max_episode_length < 1:
@@ -77,6 +82,10 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.terminated = np.zeros((E, L), dtype=np.float32)
         self.expert = np.zeros((E, L), dtype=np.float32)
         self.lengths = np.zeros(E, dtype=np.int64)  # filled steps per slot
+        if n_bootstrap < 0:
+            raise ValueError(f"n_bootstrap must be >= 0, got {n_bootstrap}.")
+        self.n_bootstrap = int(n_bootstrap)
+        self.bootstrap = np.ones((E, n_bootstrap), dtype=np.float32) if n_bootstrap else None
         self.complete = np.zeros(E, dtype=bool)  # only finished slots are sampled
         self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
         self._step = np.zeros(n_envs, dtype=np.int64)
@@ -94,6 +103,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
             self._n_transitions -= int(self.lengths[slot])
         self.complete[slot] = False
         self.lengths[slot] = 0
+        if self.bootstrap is not None:
+            # Poisson(1) counts: the online version of resampling with replacement (Oza & Russell 2001).
+            self.bootstrap[slot] = np.random.poisson(1.0, self.n_bootstrap)
         # A slot still being written by another env is never reused: that env restarts elsewhere.
         for other in np.flatnonzero(self._slot == slot):
             self._slot[other] = -1
@@ -122,35 +134,38 @@ class EpisodeReplayBuffer(ReplayBuffer):
         action = np.asarray(action).reshape(self.n_envs, -1)
         expert = self.pending_expert if self.pending_expert is not None else np.zeros(self.n_envs, dtype=bool)
         self.pending_expert = None
-        for env in range(self.n_envs):
-            slot = self._slot[env]
-            if slot < 0:
-                slot = self._open_slot(env)
-            t = self._step[env]
-            if t == 0:
-                self._write_obs(slot, 0, obs, env)
-            self.actions[slot, t] = action[env]
-            self.rewards[slot, t] = reward[env]
-            timeout = self.handle_timeout_termination and infos[env].get("TimeLimit.truncated", False)
-            self.terminated[slot, t] = float(done[env] and not timeout)
-            self.expert[slot, t] = float(expert[env])
-            self._write_obs(slot, t + 1, next_obs, env)
-            self._step[env] = t + 1
-            self.lengths[slot] = t + 1
-            if done[env] or t + 1 == self.max_episode_length:
-                self.complete[slot] = True
-                self._n_transitions += int(t + 1)
-                if done[env]:
-                    self._slot[env] = -1
-                else:
-                    # Episode goes on past the slot length: continue in a new slot from next_obs.
-                    new_slot = self._open_slot(env)
-                    self._write_obs(new_slot, 0, next_obs, env)
+        done = np.asarray(done, dtype=bool).reshape(self.n_envs)
+        for env in np.flatnonzero(self._slot < 0):
+            self._open_slot(env)
+        # All envs write one step each: fancy indexing over (slot, step) pairs, no per-env loop.
+        slots, t = self._slot.copy(), self._step.copy()
+        starting = np.flatnonzero(t == 0)
+        if starting.size:
+            self._write_obs(slots[starting], t[starting], obs, starting)
+        timeout = np.zeros(self.n_envs, dtype=bool)
+        if self.handle_timeout_termination:
+            timeout = np.array([bool(info.get("TimeLimit.truncated", False)) for info in infos])
+        self.actions[slots, t] = action
+        self.rewards[slots, t] = np.asarray(reward).reshape(self.n_envs)
+        self.terminated[slots, t] = done & ~timeout
+        self.expert[slots, t] = expert
+        self._write_obs(slots, t + 1, next_obs, np.arange(self.n_envs))
+        self._step = t + 1
+        self.lengths[slots] = t + 1
+        for env in np.flatnonzero(done | (t + 1 == self.max_episode_length)):
+            self.complete[slots[env]] = True
+            self._n_transitions += int(t[env] + 1)
+            if done[env]:
+                self._slot[env] = -1
+            else:
+                # Episode goes on past the slot length: continue in a new slot from next_obs.
+                new_slot = self._open_slot(env)
+                self._write_obs(np.array([new_slot]), np.array([0]), next_obs, np.array([env]))
 
-    def _write_obs(self, slot: int, t: int, obs: dict[str, np.ndarray], env: int) -> None:
-        self.obs[slot, t] = obs["obs"][env]
-        self.state[slot, t] = obs["state"][env]
-        self.action_mask[slot, t] = obs["action_mask"][env]
+    def _write_obs(self, slots: np.ndarray, t: np.ndarray, obs: dict[str, np.ndarray], envs: np.ndarray) -> None:
+        self.obs[slots, t] = obs["obs"][envs]
+        self.state[slots, t] = obs["state"][envs]
+        self.action_mask[slots, t] = obs["action_mask"][envs]
 
     # ----------------------------------------------------------------- reading
     def size(self) -> int:
@@ -189,6 +204,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             filled=to(filled),
             expert=to(self.expert[batch_inds, :T]),
             indices=batch_inds,
+            bootstrap=to(self.bootstrap[batch_inds]) if getattr(self, "bootstrap", None) is not None else None,
         )
 
     def reset(self) -> None:

@@ -34,6 +34,8 @@ def test_learn_runs_and_logs_on_simple_spread(policy, tmp_path):
     for key in ("train/loss", "train/q_taken_mean", "train/td_error_abs"):
         assert key in values and np.isfinite(values[key])
     assert 0.0 < model.exploration_rate < 1.0
+    # rollout/ep_rew_mean comes from SB3's Monitor: the team return of whole episodes.
+    assert len(model.ep_info_buffer) == 30 and all(info["l"] == 10 for info in model.ep_info_buffer)
     assert any(f.startswith("QMIX_") for f in os.listdir(tmp_path)), "TensorBoard run folder written"
 
 
@@ -232,7 +234,7 @@ def test_td_lambda_targets_match_hand_computation():
     th.testing.assert_close(targets[0], th.tensor([1 + 0.9 * (0.5 * 10 + 0.5 * g1), g1, 3.0]))
     # Row 1 ends after one step (a time-limit cut): it bootstraps from Q_next alone.
     assert targets[1, 0].item() == pytest.approx(1 + 0.9 * 5)
-    one_step = QMIX("MlpPolicy", "two_step_v0", gamma=0.9)._td_targets(rewards, terminated, filled, q_next)
+    one_step = QMIX("MlpPolicy", "two_step_v0", gamma=0.9, td_lambda=0.0)._td_targets(rewards, terminated, filled, q_next)
     th.testing.assert_close(one_step, rewards + 0.9 * (1 - terminated) * q_next)
     with pytest.raises(ValueError, match="td_lambda"):
         QMIX("MlpPolicy", "two_step_v0", td_lambda=1.5)

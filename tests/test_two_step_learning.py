@@ -29,6 +29,11 @@ def fit_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> tupl
         exploration_initial_eps=1.0,
         exploration_final_eps=1.0,
         normalize_reward=False,
+        # One-step targets, as in the paper: TD(lambda) would mix in the returns of the uniform
+        # exploration policy and bias the values it is meant to recover.
+        td_lambda=0.0,
+        gamma=0.99,
+        learning_rate=5e-4,
         policy_kwargs=dict(hidden_dim=32),
     )
     model.learn(steps)

@@ -1,0 +1,1 @@
+"""Subcommands of the ``sb3-qmix`` command line (each module: ``add_parser`` and ``run``)."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import re
 import sys
 
 ROOT = os.path.abspath(os.path.join(os.path.dirname(__file__), ".."))
@@ -19,7 +20,6 @@ version = release = __version__
 
 extensions = [
     "sphinx.ext.autodoc",
-    "sphinx.ext.autosummary",
     "sphinx.ext.viewcode",
     "myst_parser",
 ]
@@ -38,7 +38,9 @@ autoclass_content = "class"
 # Optional dependencies of the LLM planner and fine-tuning: mocked when not installed so the
 # API pages build without them.
 autodoc_mock_imports = [
-    name for name in ("transformers", "peft", "accelerate", "gguf", "openai", "datasets") if importlib.util.find_spec(name) is None
+    name
+    for name in ("transformers", "peft", "accelerate", "gguf", "openai", "datasets")
+    if importlib.util.find_spec(name) is None
 ]
 
 # No network during builds: intersphinx stays off, links to SB3 / PettingZoo are plain URLs.
@@ -53,3 +55,17 @@ else:  # pragma: no cover - fallback when the docs extra is not installed
     html_theme = "alabaster"
 html_static_path: list[str] = []
 html_title = f"sb3_qmix {__version__}"
+
+
+# An inline literal cannot end in a space in reST (``agent i: `` is a docutils warning, an error
+# under -W). Docstrings that quote such text (the planners' answer cue) render it without the
+# trailing space; the source docstrings are unchanged.
+_LITERAL_WITH_TRAILING_SPACE = re.compile(r"(?:^|(?<=[\s(]))``([^`\s][^`]*?)\s+``(?=[\s).,;:]|$)")
+
+
+def _strip_literal_trailing_space(app, what, name, obj, options, lines) -> None:  # noqa: ANN001
+    lines[:] = [_LITERAL_WITH_TRAILING_SPACE.sub(r"``\1``", line) for line in lines]
+
+
+def setup(app) -> None:  # noqa: ANN001
+    app.connect("autodoc-process-docstring", _strip_literal_trailing_space)

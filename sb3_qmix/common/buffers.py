@@ -50,6 +50,8 @@ class EpisodeReplayBuffer(ReplayBuffer):
     :param n_bootstrap: number of ensemble members that each get a ``Poisson(1)`` weight per stored
         episode, drawn once when the episode's slot is opened (0: none). Fixed per episode, as
         Bootstrapped DQN fixes its masks, so each member trains on its own resample of the data.
+    :param bootstrap_seed: seed of those draws; they use their own generator, so an ensemble does not
+        change the episodes the main update samples.
     """
 
     def __init__(
@@ -63,6 +65,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         optimize_memory_usage: bool = False,
         handle_timeout_termination: bool = True,
         n_bootstrap: int = 0,
+        bootstrap_seed: int | None = None,
     ) -> None:
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if max_episode_length < 1:
@@ -86,6 +89,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             raise ValueError(f"n_bootstrap must be >= 0, got {n_bootstrap}.")
         self.n_bootstrap = int(n_bootstrap)
         self.bootstrap = np.ones((E, n_bootstrap), dtype=np.float32) if n_bootstrap else None
+        self._bootstrap_rng = np.random.default_rng(bootstrap_seed)
         self.complete = np.zeros(E, dtype=bool)  # only finished slots are sampled
         self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
         self._step = np.zeros(n_envs, dtype=np.int64)
@@ -105,7 +109,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.lengths[slot] = 0
         if self.bootstrap is not None:
             # Poisson(1) counts: the online version of resampling with replacement (Oza & Russell 2001).
-            self.bootstrap[slot] = np.random.poisson(1.0, self.n_bootstrap)
+            self.bootstrap[slot] = self._bootstrap_rng.poisson(1.0, self.n_bootstrap)
         # A slot still being written by another env is never reused: that env restarts elsewhere.
         for other in np.flatnonzero(self._slot == slot):
             self._slot[other] = -1

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import numpy as np
@@ -22,9 +23,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
 from sb3_qmix.envs.make import make_ma_vec_env
-from sb3_qmix.qmix.policies import AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
+from sb3_qmix.qmix.ensemble import MixerEnsemble
+from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
 
 SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
+
+# expert_hook(obs, actions, uncertainty) -> (actions to execute (n_envs, n_agents), used expert (n_envs,) bool)
+ExpertHook = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 DEFAULT_EPISODE_LENGTH = 100  # slot length when the env declares no time limit
 DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when QMIX builds VecSimpleSpread from a name
@@ -43,7 +48,10 @@ class QMIX(OffPolicyAlgorithm):
     :class:`~sb3_qmix.common.buffers.EpisodeReplayBuffer` (needed by recurrent agents; the
     others train on the same batches).
 
-    Paper: https://arxiv.org/abs/1803.11485. Defaults follow EPyMARL's QMIX (see DESIGN.md).
+    Paper: https://arxiv.org/abs/1803.11485. Defaults start from EPyMARL's QMIX (Adam, 32-episode
+    batches, one update per episode, double Q, grad clip 10, reward scaling) with what measured
+    better on simple_spread in ``benchmarks/spread.py``: ``gamma=0.9`` (as JaxMARL uses on MPE),
+    TD(0.6) targets (pymarl2), ``learning_rate=1e-3`` and a target update every 2,000 env steps.
 
     :param policy: ``"MlpPolicy"``, ``"RnnPolicy"``, ``"AttnPolicy"`` or a :class:`QMIXPolicy` subclass.
     :param env: a VecEnv of :class:`~sb3_qmix.envs.ParallelEnvAdapter`, one adapter, a PettingZoo
@@ -68,6 +76,16 @@ class QMIX(OffPolicyAlgorithm):
     :param normalize_reward: divide rewards by their running std in the TD target (EPyMARL
         standardises rewards); predictions and logged returns stay in env units.
     :param td_lambda: TD(lambda) targets over the sampled episodes (0: one-step; pymarl2 uses ~0.6).
+    :param ensemble_size: ``K`` bootstrapped mixers beside the main one (:mod:`sb3_qmix.qmix.ensemble`)
+        whose std of ``Q_tot`` at the greedy joint action is ``last_uncertainty`` (1: no ensemble, no cost).
+        They train on detached agent utilities with their own optimizer, so the main update is unchanged.
+    :param ensemble_kwargs: keyword arguments of :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble`
+        (``embed_dim``, ``hypernet_dim``; the policy's widths by default).
+    :param expert_margin: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
+        agent utilities of expert steps, ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` (0: off).
+        :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` sets it while it trains.
+    :param expert_margin_gap: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
+        utilities are trained in (rewards divided by their running std when ``normalize_reward``).
     :param max_episode_length: buffer slot length; read from the env's time limit when ``None``.
     :param n_envs: number of envs when ``env`` is a name (ignored otherwise); default 8 for the
         vectorized simple_spread, else 1.
@@ -96,15 +114,15 @@ class QMIX(OffPolicyAlgorithm):
         self,
         policy: str | type[QMIXPolicy],
         env: GymEnv | ParallelEnv | str,
-        learning_rate: float | Schedule = 5e-4,
+        learning_rate: float | Schedule = 1e-3,
         buffer_size: int = 125_000,
         learning_starts: int = 1_000,
         batch_size: int = 32,
         tau: float = 1.0,
-        gamma: float = 0.99,
+        gamma: float = 0.9,
         train_freq: int | tuple[int, str] = (1, "episode"),
         gradient_steps: int = 1,
-        target_update_interval: int = 5_000,
+        target_update_interval: int = 2_000,
         exploration_fraction: float = 0.25,
         exploration_initial_eps: float = 1.0,
         exploration_final_eps: float = 0.05,
@@ -112,7 +130,11 @@ class QMIX(OffPolicyAlgorithm):
         mixer: str = "qmix",
         double_q: bool = True,
         normalize_reward: bool = True,
-        td_lambda: float = 0.0,
+        td_lambda: float = 0.6,
+        ensemble_size: int = 1,
+        ensemble_kwargs: dict[str, Any] | None = None,
+        expert_margin: float = 0.0,
+        expert_margin_gap: float = 0.8,
         max_episode_length: int | None = None,
         n_envs: int | None = None,
         env_kwargs: dict[str, Any] | None = None,
@@ -172,6 +194,18 @@ class QMIX(OffPolicyAlgorithm):
         if not 0.0 <= td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {td_lambda}.")
         self.td_lambda = td_lambda
+        if int(ensemble_size) != ensemble_size or ensemble_size < 1:
+            raise ValueError(f"ensemble_size must be an integer >= 1, got {ensemble_size}. Fix: 1 (off) or e.g. 5.")
+        self.ensemble_size = int(ensemble_size)
+        self.ensemble_kwargs = dict(ensemble_kwargs or {})
+        if expert_margin < 0 or expert_margin_gap < 0:
+            raise ValueError(f"expert_margin and expert_margin_gap must be >= 0, got {expert_margin}, {expert_margin_gap}.")
+        self.expert_margin = expert_margin
+        self.expert_margin_gap = expert_margin_gap
+        self.ensemble: MixerEnsemble | None = None
+        # Called at every acting step while learning (see _sample_action); None: the agent acts alone.
+        self.expert_hook: ExpertHook | None = None
+        self.last_uncertainty: np.ndarray | None = None  # (n_envs,) ensemble std at the last acting step
         self.max_episode_length = max_episode_length
         self.exploration_rate = exploration_initial_eps
         self._n_calls = 0
@@ -230,14 +264,39 @@ class QMIX(OffPolicyAlgorithm):
                 if layout is not None:
                     self.policy_kwargs["entity_layout"] = layout
         self.replay_buffer_kwargs.setdefault("max_episode_length", self.max_episode_length)
+        if self.ensemble_size > 1:
+            self.replay_buffer_kwargs.setdefault("n_bootstrap", self.ensemble_size)
+            self.replay_buffer_kwargs.setdefault("bootstrap_seed", self.seed)
         self.policy_kwargs["mixer"] = self.mixer
         super()._setup_model()
+        self._setup_ensemble()
         self._convert_episodic_train_freq()
         self.exploration_schedule = LinearSchedule(
             self.exploration_initial_eps, self.exploration_final_eps, self.exploration_fraction
         )
-        self.reward_rms = RunningMeanStd(shape=())
+        if getattr(self, "reward_rms", None) is None:  # a loaded model keeps its saved reward statistics
+            self.reward_rms = RunningMeanStd(shape=())
         self._hidden = None
+
+    def _setup_ensemble(self) -> None:
+        self.ensemble = None
+        if self.ensemble_size == 1:
+            return
+        policy = self.policy
+        # An eighth of the minibatch per member keeps K=5 above 0.7 of K=1's throughput (benchmarks/ensemble_cost.py).
+        kwargs = dict(embed_dim=policy.mixer_embed_dim, hypernet_dim=policy.hypernet_dim, batch_size=max(self.batch_size // 8, 1))
+        kwargs.update(self.ensemble_kwargs)
+        # Always hypernetwork mixers, also beside a VDN main mixer: VDN has no weights to disagree on.
+        self.ensemble = MixerEnsemble(
+            self.ensemble_size,
+            policy.n_agents,
+            policy.state_dim,
+            lr=self.lr_schedule(1),
+            optimizer_class=policy.optimizer_class,
+            optimizer_kwargs=policy.optimizer_kwargs,
+            seed=self.seed,  # its own generator: the main run draws the same numbers with or without it
+            **kwargs,
+        ).to(self.device)
 
     def _convert_episodic_train_freq(self) -> None:
         # SB3 cannot count episodes across several envs; express the same ratio in vector steps.
@@ -259,6 +318,7 @@ class QMIX(OffPolicyAlgorithm):
         result = super()._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
         if reset_num_timesteps or self._hidden is None:
             self._hidden = self.policy.agent_net.initial_state(self.n_envs) if self.policy.recurrent else None
+        self.last_uncertainty = np.zeros(self.n_envs, dtype=np.float32)  # stays 0 without an ensemble
         return result
 
     # ------------------------------------------------------------------ acting
@@ -270,14 +330,75 @@ class QMIX(OffPolicyAlgorithm):
     def _sample_action(
         self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Epsilon-greedy joint actions for all envs (uniform over available actions while warming up)."""
+        """Epsilon-greedy joint actions for all envs (uniform over available actions while warming up).
+
+        With an ensemble, ``last_uncertainty`` is updated from the same forward pass. With an
+        ``expert_hook`` (like ``action_noise``, an exploration hook; an
+        :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` installs one), the hook gets
+        ``(observation, actions, uncertainty)`` and returns the joint actions to execute and a
+        ``(n_envs,)`` bool of the envs whose actions came from the expert; the flags are stored
+        with the transition (``replay_buffer.expert``).
+        """
         assert self._last_obs is not None and isinstance(self._last_obs, dict)
         epsilon = 1.0 if self.num_timesteps < learning_starts else self.exploration_rate
         obs, mask = self._obs_tensors(self._last_obs)
         with th.no_grad():
-            actions, self._hidden, _ = self.policy.act(obs, mask, self._hidden, epsilon)
+            actions, self._hidden, q = self.policy.act(obs, mask, self._hidden, epsilon)
+            if self.ensemble is not None:
+                self.last_uncertainty = self._uncertainty_from_q(q, mask, self._last_obs["state"])
+                self.logger.record_mean("expert/uncertainty_mean", float(self.last_uncertainty.mean()))
         actions_np = actions.cpu().numpy()
+        if self.expert_hook is not None:
+            actions_np = self._apply_expert_hook(actions_np)
         return actions_np, actions_np
+
+    def _apply_expert_hook(self, actions: np.ndarray) -> np.ndarray:
+        assert self.expert_hook is not None and isinstance(self._last_obs, dict)
+        uncertainty = self.last_uncertainty if self.last_uncertainty is not None else np.zeros(self.n_envs, np.float32)
+        executed, used = self.expert_hook(self._last_obs, actions, uncertainty)
+        executed, used = np.asarray(executed), np.asarray(used, dtype=bool)
+        if executed.shape != actions.shape or used.shape != (actions.shape[0],):
+            raise ValueError(
+                f"expert_hook returned actions of shape {executed.shape} and flags of shape {used.shape}; expected "
+                f"{actions.shape} and {(actions.shape[0],)}. Fix: return (joint actions for every env, bool per env)."
+            )
+        self.replay_buffer.pending_expert = used  # consumed by the next replay_buffer.add
+        return executed.astype(actions.dtype, copy=False)
+
+    def _q_unit(self) -> float:
+        """Env reward units per trained Q unit (rewards are divided by their running std when normalised)."""
+        return float(np.sqrt(self.reward_rms.var + 1e-8)) if self.normalize_reward else 1.0
+
+    def _uncertainty_from_q(self, q: th.Tensor, mask: th.Tensor, state: np.ndarray) -> np.ndarray:
+        assert self.ensemble is not None
+        greedy = masked_argmax(q, mask)  # (n_envs, N)
+        q_greedy = q.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)  # (n_envs, N)
+        state_t = th.as_tensor(state, dtype=th.float32, device=self.device)
+        return self.ensemble.std(q_greedy, state_t).cpu().numpy() * self._q_unit()
+
+    def predict_uncertainty(self, observation: dict[str, np.ndarray], state: np.ndarray | None = None) -> np.ndarray:
+        """Ensemble std of ``Q_tot`` at the greedy joint action, in env reward units.
+
+        :param observation: the adapter's Dict observation, batched ``(n_envs, ...)`` or for one env.
+        :param state: hidden state ``(n_envs, n_agents, H)`` of a recurrent policy (zeros when ``None``).
+        :return: ``(n_envs,)`` uncertainties (``(1,)`` for one env); zeros without an ensemble.
+        """
+        obs, mask = self._obs_tensors(observation)
+        states = np.asarray(observation["state"], dtype=np.float32)
+        if obs.dim() == 2:
+            obs, mask, states = obs.unsqueeze(0), mask.unsqueeze(0), states[None]
+        if self.ensemble is None:
+            return np.zeros(obs.shape[0], dtype=np.float32)
+        hidden = None
+        if self.policy.recurrent:
+            hidden = (
+                th.as_tensor(state, dtype=th.float32, device=self.device)
+                if state is not None
+                else self.policy.agent_net.initial_state(obs.shape[0])
+            )
+        with th.no_grad():
+            q, _ = self.policy.agent_net(obs, hidden)
+            return self._uncertainty_from_q(q, mask, states)
 
     def _store_transition(
         self,
@@ -310,6 +431,8 @@ class QMIX(OffPolicyAlgorithm):
         self._n_calls += 1
         if self._n_calls % max(self.target_update_interval // self.n_envs, 1) == 0:
             polyak_update(self.policy.online_parameters(), self.policy.target_parameters(), self.tau)
+            if self.ensemble is not None:
+                self.ensemble.update_target(self.tau)
         self.exploration_rate = self.exploration_schedule(self._current_progress_remaining)
         self.logger.record("rollout/exploration_rate", self.exploration_rate)
 
@@ -320,13 +443,15 @@ class QMIX(OffPolicyAlgorithm):
         ``Q_tot(s_t, u_t) = mixer(Q_i(o_i, u_i) for the stored actions u_t, s_t)`` and the target
         ``r_t + gamma * (1 - terminated_t) * Q_tot_target(s_{t+1}, u*)``, where ``u*`` maximises the
         online utilities over available actions (double Q). Time-limit cuts are not terminations,
-        so they bootstrap.
+        so they bootstrap. With ``expert_margin > 0`` the large-margin loss on expert steps is added
+        (:meth:`_margin_loss`); with an ensemble, its members then take one step on the same batch.
         """
         self.policy.set_training_mode(True)
-        self._update_learning_rate(self.policy.optimizer)
+        optimizers = [self.policy.optimizer] + ([self.ensemble.optimizer] if self.ensemble is not None else [])
+        self._update_learning_rate(optimizers)
         policy = self.policy
         reward_scale = 1.0 / float(np.sqrt(self.reward_rms.var + 1e-8)) if self.normalize_reward else 1.0
-        losses, q_taken_means, td_abs = [], [], []
+        losses, q_taken_means, td_abs, margin_losses, ensemble_losses = [], [], [], [], []
         for _ in range(gradient_steps):
             batch = self.replay_buffer.sample(batch_size)
             q = policy.agent_net.forward_sequence(batch.obs)  # (B, T+1, N, A)
@@ -343,10 +468,16 @@ class QMIX(OffPolicyAlgorithm):
             td_error = (q_tot - target) * batch.filled
             n_filled = batch.filled.sum().clamp(min=1.0)
             loss = td_error.pow(2).sum() / n_filled
+            if self.expert_margin > 0.0:
+                margin_loss = self._margin_loss(q[:, :-1], batch.actions, batch.action_mask[:, :-1], batch.expert * batch.filled)
+                loss = loss + self.expert_margin * margin_loss
+                margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
             loss.backward()
             th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
             policy.optimizer.step()
+            if self.ensemble is not None:
+                ensemble_losses.append(self._train_ensemble(batch, q_taken.detach(), q_next, reward_scale))
             losses.append(loss.item())
             q_taken_means.append(((q_taken.mean(-1) * batch.filled).sum() / n_filled).item() / reward_scale)
             td_abs.append((td_error.abs().sum() / n_filled).item())
@@ -356,6 +487,67 @@ class QMIX(OffPolicyAlgorithm):
         self.logger.record("train/q_taken_mean", float(np.mean(q_taken_means)))
         self.logger.record("train/td_error_abs", float(np.mean(td_abs)))
         self.logger.record("train/reward_scale", reward_scale)
+        if margin_losses:
+            self.logger.record("train/margin_loss", float(np.mean(margin_losses)))
+        if ensemble_losses:
+            self.logger.record("train/ensemble_loss", float(np.mean(ensemble_losses)))
+
+    def _train_ensemble(self, batch: Any, q_taken: th.Tensor, q_next: th.Tensor, reward_scale: float) -> float:
+        """One step of the ensemble members on the batch the main update just used.
+
+        Each member fits ``r + gamma * (1 - terminated) * Q_tot_target_k(q_next, s')`` with the main
+        target's utilities ``q_next`` at the double-Q next actions and its own target mixer, on its own
+        bootstrap resample of the minibatch episodes (see :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble`).
+
+        :param batch: the sampled :class:`~sb3_qmix.common.buffers.EpisodeBatch`.
+        :param q_taken: ``(B, T, N)`` detached utilities of the stored actions.
+        :param q_next: ``(B, T, N)`` target utilities at the next actions.
+        :param reward_scale: factor applied to rewards in the TD target.
+        :return: the members' mean loss.
+        """
+        ensemble = self.ensemble
+        assert ensemble is not None
+        K, (B, T) = ensemble.n_members, batch.rewards.shape
+        weights = batch.bootstrap
+        if weights is None:  # a buffer without stored weights (e.g. loaded from a K=1 run): draw them now
+            weights = th.poisson(th.ones(B, K, device=self.device), generator=ensemble._generator(th.device(self.device)))
+        states, rewards, terminated, filled = batch.state, batch.rewards * reward_scale, batch.terminated, batch.filled
+        idx = ensemble.sample_episodes(weights)  # (K, b) or None
+        if idx is not None:  # each member's own episodes: (B, ...) -> (K, b, ...)
+            q_taken, q_next, states = q_taken[idx], q_next[idx], states[idx]
+            rewards, terminated, filled = rewards[idx], terminated[idx], filled[idx]
+            member_weights = None
+        else:  # every member on all episodes, weighted
+            q_taken, q_next, states, rewards, terminated, filled = (
+                x.expand(K, *x.shape) for x in (q_taken, q_next, states, rewards, terminated, filled)
+            )
+            member_weights = weights.T  # (K, B)
+
+        def td_targets(q_tot_next: th.Tensor) -> th.Tensor:  # (K, b, T) -> (K, b, T)
+            # Members folded into the batch axis: _td_targets works on (rows, T).
+            flat = [x.reshape(-1, T) for x in (rewards, terminated, filled, q_tot_next)]
+            return self._td_targets(*flat).view(K, -1, T)
+
+        return ensemble.train_step(q_taken, q_next, states, filled, td_targets, member_weights, self.max_grad_norm)
+
+    def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
+        """DQfD's supervised large-margin loss on the agent utilities of expert steps.
+
+        ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` with ``l = expert_margin_gap`` for ``a != a_E``
+        and 0 for ``a_E``, over available actions; it is 0 once the expert's action leads all others
+        by the gap, and it pushes ``Q_i(o, a_E)`` up (and the others down) until then.
+
+        :param q: ``(B, T, N, A)`` utilities.
+        :param actions: ``(B, T, N)`` stored (expert) actions.
+        :param mask: ``(B, T, N, A)`` bool available actions.
+        :param weights: ``(B, T)`` 1 on expert steps (0 elsewhere and on padding).
+        :return: the mean over expert agent-steps (0 when the batch holds none).
+        """
+        margins = th.full_like(q, self.expert_margin_gap).scatter_(-1, actions.unsqueeze(-1), 0.0)
+        best = (q + margins).masked_fill(~mask, MASKED_Q).max(dim=-1).values  # (B, T, N)
+        q_expert = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # (B, T, N)
+        per_step = (best - q_expert).mean(dim=-1)  # (B, T)
+        return (per_step * weights).sum() / weights.sum().clamp(min=1.0)
 
     def _td_targets(self, rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor) -> th.Tensor:
         """One-step or TD(lambda) targets over ``(B, T)`` episodes.
@@ -457,10 +649,12 @@ class QMIX(OffPolicyAlgorithm):
 
     # ------------------------------------------------------------------ saving
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "_hidden"]
+        # The hook is a callback's method: never pickled (the callback reinstalls it when training).
+        return [*super()._excluded_save_params(), "_hidden", "expert_hook", "last_uncertainty"]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
-        return ["policy", "policy.optimizer"], []
+        ensemble = ["ensemble", "ensemble.optimizer"] if self.ensemble is not None else []
+        return ["policy", "policy.optimizer", *ensemble], []
 
     @classmethod
     def load(  # type: ignore[override]

@@ -1,0 +1,137 @@
+"""Latency of one joint LLM-planner query, and how often answers are invalid.
+
+Measures ``LLMPlanner.predict`` on one simple_spread world (``--n-agents``, default 3) with the
+default model (Gemma 3 270M from PyPI; converted into the cache on first use), over states
+visited by random play. Reports, per variant:
+
+* median and 90th-percentile wall time of one query, and its median CPU time (process time;
+  with one thread it is what the query costs without other processes competing for the cores),
+* the per-step prompt size (tokens run per query: state and one cue per agent),
+* the invalid-answer rate of the constrained path (decoded answer text parsed back against
+  the mask; 0 by construction) and, with ``--unconstrained N``, of plain greedy generation
+  parsed with the same strict parser.
+
+Variants: the planner as shipped (prefix cache, tree batch, head rows of the action tokens
+only), without the prefix cache, and in float32.
+
+Usage::
+
+    nice -n 10 python benchmarks/llm_latency.py --threads 2 --queries 30 --unconstrained 10
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def observations(n_agents: int, n: int, seed: int) -> list[dict[str, np.ndarray]]:
+    """Observations of simple_spread under random play (velocities are non-zero)."""
+    from mpe2 import simple_spread_v3
+
+    from sb3_qmix.envs import ParallelEnvAdapter
+
+    env = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=n_agents, max_cycles=25))
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    out: list[dict[str, np.ndarray]] = []
+    while len(out) < n:
+        out.append(obs)
+        obs, _, terminated, truncated, _ = env.step(rng.integers(0, 5, n_agents))
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(1 << 30)))
+    return out
+
+
+def time_queries(planner: object, batch: list[dict[str, np.ndarray]], warmup: int) -> dict[str, float]:
+    """Median / p90 wall and median CPU milliseconds of ``planner.predict`` per observation."""
+    walls, cpus = [], []
+    for i, obs in enumerate(batch):
+        wall, cpu = time.perf_counter(), time.process_time()
+        planner.predict(obs)  # type: ignore[attr-defined]
+        if i >= warmup:
+            walls.append(time.perf_counter() - wall)
+            cpus.append(time.process_time() - cpu)
+    return {
+        "median_ms": 1000 * float(np.median(walls)),
+        "p90_ms": 1000 * float(np.percentile(walls, 90)),
+        "cpu_median_ms": 1000 * float(np.median(cpus)),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--n-agents", type=int, default=3)
+    parser.add_argument("--queries", type=int, default=30, help="timed queries per variant (after warm-up)")
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores)")
+    parser.add_argument("--unconstrained", type=int, default=0, help="states answered by plain generation too")
+    parser.add_argument("--variants", default="shipped,no-prefix-cache,float32")
+    parser.add_argument("--seed", type=int, default=0)
+    args = parser.parse_args()
+
+    import torch
+
+    from sb3_qmix.planners import LLMPlanner, PlannerError
+
+    torch.set_num_threads(args.threads)
+    batch = observations(args.n_agents, args.warmup + args.queries, args.seed)
+    load_avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"# LLMPlanner latency, N={args.n_agents}, {args.queries} queries, torch threads={args.threads}")
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load_avg:.1f} at start")
+    print(f"# command: nice -n 10 python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
+
+    start = time.perf_counter()
+    shipped = LLMPlanner(seed=args.seed)
+    print(f"model load (from cache) {time.perf_counter() - start:.1f} s, dtype {shipped.dtype}, device {shipped.device}")
+    prefix, state = shipped.prompt_ids(shipped.prompts_for(batch[0]["obs"][None])[0])
+    cues = sum(len(c) for c in shipped.cue_ids(args.n_agents))
+    run = len(state) + cues
+    print(f"prompt tokens: {len(prefix)} fixed (cached) + {len(state)} state + {cues} cues = {run} run per query")
+
+    rows = []
+    for variant in args.variants.split(","):
+        if variant == "shipped":
+            planner = shipped
+        elif variant == "no-prefix-cache":
+            planner, planner.use_prefix_cache = shipped, False
+        elif variant == "float32":
+            shipped.use_prefix_cache = True
+            planner = LLMPlanner(shipped.model.float(), shipped.tokenizer, seed=args.seed)
+        else:
+            raise SystemExit(f"unknown variant {variant!r}")
+        planner.stats.update(queries=0, answers=0, decisions=0, invalid=0)
+        timing = time_queries(planner, batch, args.warmup)
+        rows.append((variant, str(planner.dtype).replace("torch.", ""), timing, planner.invalid_rate))
+        print(f"  {variant:<16} done", flush=True)
+        if variant == "no-prefix-cache":
+            shipped.use_prefix_cache = True
+
+    print(f"\n{'variant':<16} {'dtype':<9} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8} {'invalid':>8}")
+    for variant, dtype, t, invalid in rows:
+        print(f"{variant:<16} {dtype:<9} {t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f} {invalid:8.1%}")
+    print("(CPU ms = process time; wall exceeds it when other processes share the cores)")
+
+    if args.unconstrained:
+        planner = LLMPlanner(shipped.model, shipped.tokenizer, seed=args.seed)  # the float32 weights now
+        invalid, t0 = 0, time.perf_counter()
+        for obs in batch[: args.unconstrained]:
+            text = planner.generate(obs, max_new_tokens=8 * args.n_agents)[0]
+            try:
+                planner.prompt.parse_answer(text, args.n_agents, obs["action_mask"])
+            except PlannerError:
+                invalid += 1
+        seconds = (time.perf_counter() - t0) / args.unconstrained
+        print(f"\nunconstrained greedy generation: {invalid}/{args.unconstrained} invalid answers "
+              f"({invalid / args.unconstrained:.0%}), {seconds:.1f} s per answer; e.g. {text!r}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,196 @@
+"""The ``sb3-qmix`` command line: a registry of subcommands.
+
+A subcommand is a pair ``add_parser(subparsers) -> ArgumentParser`` / ``run(args) -> int``;
+``add_parser`` sets ``func=run`` on its parser. They come from two places:
+
+* every module of the :mod:`sb3_qmix.commands` package (``train``, ``eval``, ...), found
+  automatically, so adding a command is adding a module there;
+* functions decorated with :func:`register` (``collect`` and ``finetune`` below).
+
+Heavy imports (torch models, transformers) happen inside ``run``, so ``--help`` stays fast.
+Nothing in the library imports this module.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import pkgutil
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import asdict
+
+AddParser = Callable[[argparse._SubParsersAction], argparse.ArgumentParser]
+_REGISTERED: list[AddParser] = []
+
+
+def register(add_parser: AddParser) -> AddParser:
+    """Add a subcommand to ``sb3-qmix`` (usable as a decorator).
+
+    :param add_parser: adds the subcommand's parser to ``subparsers`` and sets ``func``
+    :return: ``add_parser``, unchanged
+    """
+    _REGISTERED.append(add_parser)
+    return add_parser
+
+
+def _command_modules() -> list[AddParser]:
+    """``add_parser`` of every module in :mod:`sb3_qmix.commands`, in name order."""
+    try:
+        package = importlib.import_module("sb3_qmix.commands")
+    except ModuleNotFoundError:
+        return []
+    found = []
+    for info in sorted(pkgutil.iter_modules(package.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"{package.__name__}.{info.name}")
+        if hasattr(module, "add_parser"):
+            found.append(module.add_parser)
+    return found
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """:return: the ``sb3-qmix`` parser with every registered subcommand"""
+    from sb3_qmix import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="sb3-qmix",
+        description="QMIX for cooperative PettingZoo environments, with A*/LLM expert planners.",
+    )
+    parser.add_argument("--version", action="version", version=f"sb3_qmix {__version__}")
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    seen: set[str] = set()
+    for add_parser in _command_modules() + _REGISTERED:
+        sub = add_parser(subparsers)
+        if sub.prog.split()[-1] in seen:
+            raise RuntimeError(f"sb3-qmix subcommand {sub.prog.split()[-1]!r} is registered twice")
+        seen.add(sub.prog.split()[-1])
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``sb3-qmix``.
+
+    :param argv: arguments (``sys.argv[1:]`` when None)
+    :return: the exit code
+    """
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if getattr(args, "func", None) is None:
+        parser.print_help(sys.stderr)
+        return 2
+    code = args.func(args)
+    return int(code or 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# collect: expert rollouts -> JSONL
+# ---------------------------------------------------------------------------------------------
+
+
+@register
+def add_collect(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``collect``."""
+    parser = subparsers.add_parser(
+        "collect",
+        help="roll out an expert planner and write prompt/answer records (JSONL) for fine-tuning",
+        description="Roll out an expert (A* by default) and write one JSONL record per env step: the LLM planning "
+        "prompt and the expert's answer, exactly as LLMPlanner prompts and parses them.",
+    )
+    parser.add_argument("-o", "--output", default="expert_dataset.jsonl", help="JSONL file to write")
+    parser.add_argument("--env", default="simple_spread_v3", help="mpe2 name, built-in name or package.module:factory")
+    parser.add_argument("--n-agents", type=int, default=3, help="N for simple_spread")
+    parser.add_argument("--n-samples", type=int, default=1000, help="records (env steps) to write")
+    parser.add_argument("--n-envs", type=int, default=1, help="envs stepped together")
+    parser.add_argument("--planner", choices=("astar", "hungarian"), default="astar", help="the expert")
+    parser.add_argument("--explore", type=float, default=0.1, help="probability an agent executes a random action")
+    parser.add_argument("--scale", type=float, default=10.0, help="prompt numbers are round(value * scale)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(func=run_collect)
+    return parser
+
+
+def run_collect(args: argparse.Namespace) -> int:
+    """Run ``collect``.
+
+    :param args: parsed arguments
+    :return: exit code
+    """
+    from sb3_qmix.finetune import collect_expert_dataset
+    from sb3_qmix.planners import AStarPlanner, HungarianPlanner, PlanningPrompt
+
+    planner = AStarPlanner() if args.planner == "astar" else HungarianPlanner()
+    env_kwargs = {"N": args.n_agents} if args.env.startswith("simple_spread") else None
+    path = collect_expert_dataset(
+        args.env, planner, n_samples=args.n_samples, path=args.output, seed=args.seed,
+        prompt=PlanningPrompt(scale=args.scale), explore=args.explore, n_envs=args.n_envs,
+        env_kwargs=env_kwargs, progress=not args.no_progress,
+    )  # fmt: skip
+    print(f"wrote {args.n_samples} records to {path}")
+    return 0
+
+
+# ---------------------------------------------------------------------------------------------
+# finetune: JSONL -> LoRA adapter
+# ---------------------------------------------------------------------------------------------
+
+
+@register
+def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``finetune``."""
+    parser = subparsers.add_parser(
+        "finetune",
+        help="LoRA-fine-tune an LLM planner on records from `sb3-qmix collect`",
+        description="Fine-tune a LoRA adapter (PEFT + transformers Trainer; loss on the answer tokens only) and "
+        "save it; load it with LLMPlanner(adapter=OUTPUT_DIR). Needs the llm extra: pip install 'sb3_qmix[llm]'.",
+    )
+    parser.add_argument("dataset", help="JSONL file written by `sb3-qmix collect`")
+    parser.add_argument("-o", "--output-dir", default="lora-planner", help="where the adapter is saved")
+    parser.add_argument("--base-model", default=None, help="hub id or folder (default: Gemma 3 270M from PyPI, offline)")
+    parser.add_argument("--lora-r", type=int, default=16)
+    parser.add_argument("--lora-alpha", type=int, default=32)
+    parser.add_argument("--lora-dropout", type=float, default=0.05)
+    parser.add_argument("--target-modules", nargs="+", default=None, help="module names (default: attention + MLP)")
+    parser.add_argument("--epochs", type=float, default=1.0)
+    parser.add_argument("--max-steps", type=int, default=-1, help="stop after this many steps (-1: use --epochs)")
+    parser.add_argument("--learning-rate", type=float, default=2e-4)
+    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--eval-fraction", type=float, default=0.1, help="records held out for evaluation")
+    parser.add_argument("--scale", type=float, default=10.0, help="the --scale the dataset was collected with")
+    parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA when available)")
+    parser.add_argument("--dtype", default="float32", help="float32, bfloat16, float16")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+    parser.set_defaults(func=run_finetune)
+    return parser
+
+
+def run_finetune(args: argparse.Namespace) -> int:
+    """Run ``finetune``.
+
+    :param args: parsed arguments
+    :return: exit code
+    """
+    from sb3_qmix.finetune import finetune_planner
+    from sb3_qmix.planners import PlanningPrompt
+
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    result = finetune_planner(
+        args.dataset, args.base_model, args.output_dir, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
+        lora_dropout=args.lora_dropout, target_modules=args.target_modules, epochs=args.epochs,
+        max_steps=args.max_steps, learning_rate=args.learning_rate, batch_size=args.batch_size,
+        eval_fraction=args.eval_fraction, seed=args.seed, prompt=PlanningPrompt(scale=args.scale),
+        device=args.device, dtype=args.dtype, progress=not args.no_progress,
+    )  # fmt: skip
+    print(json.dumps(asdict(result), indent=2))
+    print(f"load it with: LLMPlanner(adapter={args.output_dir!r})")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -7,11 +7,8 @@ import os
 import time
 
 import numpy as np
-import torch as th
-from stable_baselines3.common.evaluation import evaluate_policy
 
-from sb3_qmix.envs import make_ma_vec_env
-from sb3_qmix.qmix import QMIX
+POLICIES = ("AttnPolicy", "MlpPolicy", "RnnPolicy")  # QMIX.policy_aliases, without importing torch for --help
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -28,7 +25,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     parser.add_argument("--env", default="simple_spread_v3", help="mpe2 name, built-in name or package.module:factory")
     parser.add_argument("--n-agents", type=int, default=3, help="N for simple_spread")
-    parser.add_argument("--policy", default="AttnPolicy", choices=sorted(QMIX.policy_aliases))
+    parser.add_argument("--policy", default="AttnPolicy", choices=POLICIES)
     parser.add_argument("--total-timesteps", type=int, default=200_000)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--log-dir", default="runs/qmix", help="where model.zip and TensorBoard logs go")
@@ -56,6 +53,12 @@ def run(args: argparse.Namespace) -> int:
     :param args: parsed arguments.
     :return: exit code.
     """
+    import torch as th
+    from stable_baselines3.common.evaluation import evaluate_policy
+
+    from sb3_qmix.envs import make_ma_vec_env
+    from sb3_qmix.qmix import QMIX
+
     th.set_num_threads(args.threads)
     env_kwargs = dict(N=args.n_agents) if args.env == "simple_spread_v3" else None
     os.makedirs(args.log_dir, exist_ok=True)

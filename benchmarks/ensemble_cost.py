@@ -49,24 +49,30 @@ def time_call(fn, repeats: int) -> float:
     return (time.perf_counter() - start) / repeats * 1e3
 
 
-def mixer_micro(k: int, n_agents: int, repeats: int) -> dict[str, float]:
-    """Milliseconds per forward + backward of k mixers over (32, 25) steps."""
+def mixer_micro(k: int, n_agents: int, episodes: int, shared: bool, repeats: int) -> dict[str, float]:
+    """Milliseconds per forward + backward of k mixers over ``episodes`` x 25 steps.
+
+    ``shared``: all members read the same episodes; otherwise each member has its own (as in training).
+    """
     state_dim = 6 * n_agents * n_agents
     stacked = StackedQMixer(k, n_agents, state_dim)
     mixers = [stacked.member(i) for i in range(k)]
-    qs, s = th.randn(32, 25, n_agents), th.randn(32, 25, state_dim)
+    qs, s = th.randn(k, episodes, 25, n_agents), th.randn(k, episodes, 25, state_dim)
+    if shared:
+        qs, s = qs[:1].expand_as(qs), s[:1].expand_as(s)
     params, buffers = stack_module_state(mixers)
     base = copy.deepcopy(mixers[0]).to("meta")
 
-    def one_member(p: dict, b: dict) -> th.Tensor:
-        return functional_call(base, (p, b), (qs, s))
+    def one_member(p: dict, b: dict, q: th.Tensor, x: th.Tensor) -> th.Tensor:
+        return functional_call(base, (p, b), (q, x))
 
-    single = mixers[0]
     return {
-        "one QMixer": time_call(lambda: single(qs, s).sum().backward(), repeats),
-        f"stacked x{k}": time_call(lambda: stacked(qs, s).sum().backward(), repeats),
-        f"loop x{k}": time_call(lambda: th.stack([m(qs, s) for m in mixers]).sum().backward(), repeats),
-        f"vmap x{k}": time_call(lambda: vmap(one_member)(params, buffers).sum().backward(), repeats),
+        "one QMixer": time_call(lambda: mixers[0](qs[0], s[0]).sum().backward(), repeats),
+        "stacked": time_call(
+            lambda: (stacked(qs[0], s[0]) if shared else stacked.forward_members(qs, s)).sum().backward(), repeats
+        ),
+        "loop": time_call(lambda: th.stack([m(qs[i], s[i]) for i, m in enumerate(mixers)]).sum().backward(), repeats),
+        "vmap": time_call(lambda: vmap(one_member)(params, buffers, qs, s).sum().backward(), repeats),
     }
 
 
@@ -104,12 +110,14 @@ def main() -> None:
             f"| {k} | {steps / wall[k]:.0f} | {wall[base] / wall[k]:.2f} | {steps / cpu[k]:.0f} | {cpu[base] / cpu[k]:.2f} |"
         )
 
-    print("\nmixer forward + backward, minibatch of 32 episodes x 25 steps (ms per call)")
-    print("| K | " + " | ".join(mixer_micro(2, args.n_agents, 1)) .replace("x2", "xK") + " |")
-    print("|---" * 5 + "|")
+    print("\nmixer forward + backward, ms per call (K mixers; 'own': each member on its own episodes, as in training)")
+    print("| K | episodes per member | one QMixer | stacked | loop over K | vmap |")
+    print("|---|---|---|---|---|---|")
     for k in [k for k in args.sizes if k > 1]:
-        row = mixer_micro(k, args.n_agents, args.micro_repeats)
-        print(f"| {k} | " + " | ".join(f"{v:.2f}" for v in row.values()) + " |")
+        for episodes, shared in ((32, True), (32 // 8, False)):
+            row = mixer_micro(k, args.n_agents, episodes, shared, args.micro_repeats)
+            label = f"{episodes} {'shared' if shared else 'own'}"
+            print(f"| {k} | {label} | " + " | ".join(f"{v:.2f}" for v in row.values()) + " |")
 
 
 if __name__ == "__main__":

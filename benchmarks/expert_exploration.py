@@ -59,7 +59,9 @@ def parse_overrides(items: list[str]) -> dict:
     return out
 
 
-def train(args: argparse.Namespace, seed: int, expert: bool, overrides: dict) -> tuple[QMIX, ExpertExplorationCallback | None, float]:
+def train(
+    args: argparse.Namespace, seed: int, expert: bool, overrides: dict
+) -> tuple[QMIX, ExpertExplorationCallback | None, float]:
     env = make_ma_vec_env("simple_spread_v3", n_envs=8, seed=seed, env_kwargs=dict(N=args.n_agents), vectorized=True)
     model = QMIX(args.policy, env, seed=seed, ensemble_size=args.ensemble_size if expert else 1, **overrides)
     callback = None
@@ -108,7 +110,8 @@ def main() -> None:
     print(
         f"\nsimple_spread N={args.n_agents}, VecSimpleSpread x8, {args.policy}, {args.steps} steps per run, "
         f"K={args.ensemble_size}, target_query_rate={args.target_query_rate}, plan_horizon={args.plan_horizon}, "
-        f"expert_margin={args.expert_margin}, overrides={overrides}; eval: {args.episodes} greedy episodes, same initial states"
+        f"expert_margin={args.expert_margin}, overrides={overrides}; "
+        f"eval: {args.episodes} greedy episodes, same initial states"
     )
     print("| seed | method | eval team return | query rate | plans | failures | train s |")
     print("|---|---|---|---|---|---|---|")

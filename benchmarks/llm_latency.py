@@ -17,6 +17,23 @@ only), without the prefix cache, and in float32.
 Usage::
 
     nice -n 10 python benchmarks/llm_latency.py --threads 2 --queries 30 --unconstrained 10
+
+Measured (2-core Xeon with AVX512-BF16/AMX, shared with other jobs, so wall times are upper
+bounds; N=3, 149 tokens run per query: 134 state + 15 cue tokens after a cached 128-token prefix):
+
+=================  ========  =========================  ====================  =======
+variant            dtype     median wall, 2 threads     CPU per query         invalid
+=================  ========  =========================  ====================  =======
+shipped            bfloat16  164 ms (load 2.2),         326-393 ms (2 thr.),  0 %
+                             227 ms (load 4.7)          229 ms (1 thread)
+no prefix cache    bfloat16  285-318 ms                 546-553 ms            0 %
+float32            float32   283 ms (load 2.2)          557 ms                0 %
+unconstrained      float32   10.5 s per answer          -                     100 %
+=================  ========  =========================  ====================  =======
+
+What bounds it: about 55 % of the time is the 126 linear layers (bfloat16 on AMX), 20 %
+attention (head size 256, 277 keys), the rest Gemma's per-layer norms, GELU and rotary
+embeddings; the vocabulary head costs nothing (5 rows). Fewer prompt tokens is the lever left.
 """
 
 from __future__ import annotations

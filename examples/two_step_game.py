@@ -39,6 +39,12 @@ def train(mixer: str, total_timesteps: int, seed: int) -> float:
         exploration_initial_eps=1.0,
         exploration_final_eps=1.0,
         normalize_reward=False,
+        # The paper's one-step targets and EPyMARL's learning settings (the package defaults are
+        # tuned for simple_spread): TD(lambda) would mix in the returns of the uniform exploration
+        # policy and bias the values the game is meant to show.
+        td_lambda=0.0,
+        gamma=0.99,
+        learning_rate=5e-4,
         policy_kwargs=dict(hidden_dim=32),
     )
     model.learn(total_timesteps)

@@ -16,7 +16,7 @@ from toy_envs import HeteroEnv
 from sb3_qmix import QMIX, ExpertExplorationCallback
 from sb3_qmix.envs import ParallelEnvAdapter, make_ma_vec_env
 from sb3_qmix.planners import HungarianPlanner, get_task
-from sb3_qmix.qmix.ensemble import MixerEnsemble, StackedQMixer
+from sb3_qmix.qmix.ensemble import MixerEnsemble, StackedQMixer, lambda_returns
 
 FAST = dict(learning_starts=50, batch_size=4, buffer_size=1_000, target_update_interval=50, policy_kwargs=dict(hidden_dim=16))
 
@@ -171,13 +171,16 @@ def test_adaptive_threshold_hits_the_target_rate_on_any_q_scale(scale):
     # asked the expert at every step. The adaptive default is scale-free and follows drifting values.
     rng = np.random.default_rng(0)
     model = qmix(ensemble_size=2, n_envs=8)
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), target_query_rate=0.1, warmup_steps=0, max_query_fraction=1.0))
+    cb = attached(
+        model, ExpertExplorationCallback(ConstPlanner(), target_query_rate=0.1, warmup_steps=0, max_query_fraction=1.0)
+    )
     flags = []
     for step in range(1_500):
         drift = np.exp(step / 500)  # uncertainties grow ~20x, as they do while the ensemble trains
         flags.append(drive(model, scale * drift * rng.lognormal(0.0, 0.5, size=8)))
     rate = np.mean(flags[500:])
     assert 0.08 < rate < 0.13, rate
+    assert cb.threshold > 10 * scale, "the threshold followed the uncertainties up"
 
     absolute = attached(
         qmix(ensemble_size=2, n_envs=8),
@@ -198,7 +201,9 @@ def test_adaptive_threshold_in_training_gives_about_the_target_rate():
 
 def test_max_query_fraction_is_a_hard_budget():
     model = qmix(ensemble_size=2, n_envs=8)
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=0.2, warmup_steps=0))
+    cb = attached(
+        model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=0.2, warmup_steps=0)
+    )
     for _ in range(100):
         used = drive(model, np.linspace(1, 2, 8))
         assert cb.n_queries <= 0.2 * cb.n_steps
@@ -208,13 +213,19 @@ def test_max_query_fraction_is_a_hard_budget():
 
 def test_warmup_and_query_schedule_stop_queries():
     model = qmix(ensemble_size=2, n_envs=4)
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=10**9))
+    cb = attached(
+        model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=10**9)
+    )
     assert not any(drive(model, np.ones(4)).any() for _ in range(20)), "no queries during warm-up"
     model = qmix(ensemble_size=2, n_envs=4)
     cb = attached(
         model,
         ExpertExplorationCallback(
-            ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0, query_schedule=lambda progress: 0.0
+            ConstPlanner(),
+            uncertainty_threshold=0.0,
+            max_query_fraction=1.0,
+            warmup_steps=0,
+            query_schedule=lambda progress: 0.0,
         ),
     )
     assert not any(drive(model, np.ones(4)).any() for _ in range(20)) and cb.n_queries == 0
@@ -224,7 +235,10 @@ def test_warmup_and_query_schedule_stop_queries():
 def test_plan_horizon_keeps_an_env_with_the_expert_and_ends_with_the_episode():
     model = qmix(ensemble_size=2, n_envs=2)
     planner = ConstPlanner()
-    cb = attached(model, ExpertExplorationCallback(planner, uncertainty_threshold=1.0, max_query_fraction=1.0, warmup_steps=0, plan_horizon=4))
+    cb = attached(
+        model,
+        ExpertExplorationCallback(planner, uncertainty_threshold=1.0, max_query_fraction=1.0, warmup_steps=0, plan_horizon=4),
+    )
     high_once = [np.array([5.0, 0.0])] + [np.zeros(2)] * 5
     flags = np.array([drive(model, u) for u in high_once])
     np.testing.assert_array_equal(flags[:, 0], [1, 1, 1, 1, 0, 0]), "4 steps from one threshold crossing"
@@ -254,11 +268,14 @@ class PlanPlanner:
 def test_open_loop_plans_are_followed_without_asking_again():
     model = qmix(ensemble_size=2, n_envs=2)
     planner = PlanPlanner()
-    cb = attached(model, ExpertExplorationCallback(planner, uncertainty_threshold=1.0, max_query_fraction=1.0, warmup_steps=0, plan_horizon=3))
+    cb = attached(
+        model,
+        ExpertExplorationCallback(planner, uncertainty_threshold=1.0, max_query_fraction=1.0, warmup_steps=0, plan_horizon=3),
+    )
     obs = model.env.reset()
     model._last_obs = obs
     executed = [model.expert_hook(obs, np.full((2, 2), 4), np.array([5.0, 0.0]))[0][0, 0] for _ in range(3)]
-    assert executed == [0, 1, 2] and planner.plan_calls == 1
+    assert executed == [0, 1, 2] and planner.plan_calls == 1 and cb.n_plans == 1 and cb.n_queries == 3
 
 
 # ---------------------------------------------------------------------- failures
@@ -294,8 +311,13 @@ def test_failing_planner_falls_back_to_the_agents_with_one_warning(planner):
     logged: list[float] = []
     model.set_logger(configure(None, []))
     record = model.logger.record
-    model.logger.record = lambda key, value, exclude=None: (logged.append(value) if key == "expert/failures" else None, record(key, value, exclude))
-    cb = ExpertExplorationCallback(planner, uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0, planner_timeout=0.01)
+    model.logger.record = lambda key, value, exclude=None: (
+        logged.append(value) if key == "expert/failures" else None,
+        record(key, value, exclude),
+    )
+    cb = ExpertExplorationCallback(
+        planner, uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0, planner_timeout=0.01
+    )
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
         model.learn(120, callback=cb)
@@ -308,7 +330,10 @@ def test_failing_planner_falls_back_to_the_agents_with_one_warning(planner):
 
 def test_action_unavailable_under_the_mask_is_a_failure():
     model = qmix(ensemble_size=2, env=ParallelEnvAdapter(HeteroEnv()))
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(action=3), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0))
+    cb = attached(
+        model,
+        ExpertExplorationCallback(ConstPlanner(action=3), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0),
+    )
     obs = model.env.reset()
     model._last_obs = obs
     with pytest.warns(RuntimeWarning, match="not available under its action mask"):
@@ -340,7 +365,12 @@ def test_callback_in_a_callback_list_with_eval_and_checkpoint(tmp_path):
 def test_callback_needs_an_ensemble_and_valid_arguments():
     with pytest.raises(ValueError, match="ensemble_size"):
         qmix(ensemble_size=1).learn(10, callback=ExpertExplorationCallback(ConstPlanner()))
-    for bad in (dict(uncertainty_threshold="high"), dict(target_query_rate=0.0), dict(plan_horizon=0), dict(max_query_fraction=2)):
+    for bad in (
+        dict(uncertainty_threshold="high"),
+        dict(target_query_rate=0.0),
+        dict(plan_horizon=0),
+        dict(max_query_fraction=2),
+    ):
         with pytest.raises(ValueError):
             ExpertExplorationCallback(ConstPlanner(), **bad)
     with pytest.raises(TypeError, match="planner"):
@@ -443,3 +473,31 @@ def test_ensemble_leaves_the_main_update_unchanged():
         runs.append((model.replay_buffer.actions.copy(), th.nn.utils.parameters_to_vector(model.policy.online_parameters())))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
     th.testing.assert_close(runs[0][1], runs[1][1])
+
+
+@pytest.mark.parametrize("td_lambda", [0.0, 0.6, 1.0])
+def test_loop_free_lambda_returns_equal_the_td_targets_of_qmix(td_lambda):
+    model = qmix(ensemble_size=1, td_lambda=td_lambda, gamma=0.9)
+    gen = th.Generator().manual_seed(0)
+    R, T = 6, 7
+    rewards, q_next = th.randn(R, T, generator=gen), th.randn(R, T, generator=gen)
+    lengths = th.tensor([7, 7, 5, 3, 1, 6])
+    filled = (th.arange(T)[None] < lengths[:, None]).float()
+    terminated = th.zeros(R, T)
+    terminated[1, 6] = terminated[2, 4] = terminated[3, 1] = 1.0  # some end early, some mid-slot
+    expected = model._td_targets(rewards, terminated, filled, q_next)
+    got = lambda_returns(rewards, terminated, filled, q_next, gamma=0.9, td_lambda=td_lambda)
+    th.testing.assert_close(got * filled, expected * filled)
+
+
+def test_adaptive_threshold_starts_from_the_uncertainties_at_the_end_of_warmup():
+    model = qmix(ensemble_size=2, n_envs=4)
+    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), warmup_steps=1_000, window=200, max_query_fraction=1.0))
+    rng = np.random.default_rng(0)
+    for step in range(250):  # warm-up (4 envs per step): uncertainties rise from ~1 to ~85
+        model.num_timesteps = 4 * step
+        assert not drive(model, (1 + step / 3) * rng.uniform(0.9, 1.1, size=4)).any()
+    model.num_timesteps = 1_000
+    drive(model, np.full(4, 100.0))
+    # The 0.9 quantile of the last 200 warm-up values (steps 200-249: 68-84 +-10%), not of the first ones (~5).
+    assert 75 < cb.threshold < 95, cb.threshold

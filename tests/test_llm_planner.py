@@ -290,6 +290,8 @@ def test_default_model_plans_offline() -> None:
     assert planner.invalid_rate == 0.0
     prefix, state = planner.prompt_ids(planner.prompts_for(obs["obs"])[0])
     assert len(state) < 160  # compact: the per-step part of an N=3 prompt
-    cached = planner.action_logits(obs)
-    planner.use_prefix_cache = False
-    np.testing.assert_allclose(planner.action_logits(obs), cached, atol=0.15)  # bfloat16 on CPU: loose
+    # the prefix cache is exact in float32 (in bfloat16 rounding differs by ~1%)
+    exact = LLMPlanner(planner.model.float(), planner.tokenizer)
+    cached = exact.action_logits(obs)
+    exact.use_prefix_cache = False
+    np.testing.assert_allclose(exact.action_logits(obs), cached, atol=2e-3, rtol=1e-4)

@@ -14,6 +14,7 @@ import time
 import urllib.request
 from collections.abc import Iterator
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -245,7 +246,7 @@ def test_parse_answer_formats() -> None:
 
 
 @pytest.mark.slow
-def test_llama_cpp_server(tmp_path: object) -> None:
+def test_llama_cpp_server(tmp_path: Path) -> None:
     pytest.importorskip(
         "llama_cpp.server", reason="llama-cpp-python[server] is not installed (pip install 'llama-cpp-python[server]')"
     )
@@ -255,14 +256,15 @@ def test_llama_cpp_server(tmp_path: object) -> None:
         port = sock.getsockname()[1]
     cmd = [sys.executable, "-m", "llama_cpp.server", "--model", str(gguf), "--host", "127.0.0.1", "--port", str(port),
            "--n_ctx", "1024", "--chat_format", "gemma", "--n_threads", "2"]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env={**os.environ, "NO_PROXY": "*"})
+    log = open(tmp_path / "server.log", "wb")  # noqa: SIM115 (a pipe would fill up and block the server)
+    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env={**os.environ, "NO_PROXY": "*"})
     try:
         base = f"http://127.0.0.1:{port}/v1"
         opener = urllib.request.build_opener(urllib.request.ProxyHandler({}))
         deadline = time.time() + 120
         while True:  # wait (bounded) for the server to come up
             if proc.poll() is not None:
-                pytest.fail(f"llama_cpp.server exited: {proc.communicate()[1].decode()[-2000:]}")
+                pytest.fail(f"llama_cpp.server exited: {(tmp_path / 'server.log').read_text()[-2000:]}")
             try:
                 opener.open(base + "/models", timeout=2).read()
                 break
@@ -289,3 +291,4 @@ def test_llama_cpp_server(tmp_path: object) -> None:
             proc.wait(timeout=10)
         except subprocess.TimeoutExpired:
             proc.kill()
+        log.close()

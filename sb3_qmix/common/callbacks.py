@@ -163,11 +163,10 @@ class ExpertExplorationCallback(BaseCallback):
 
     # ------------------------------------------------------------------ SB3 callback events
     def _on_training_start(self) -> None:
-        model = self.model
+        model: Any = self.model  # a QMIX (not imported: QMIX imports this package)
         if not hasattr(model, "expert_hook"):
             raise TypeError(
-                f"ExpertExplorationCallback works with sb3_qmix.QMIX, got {type(model).__name__}. "
-                "Fix: train a QMIX model."
+                f"ExpertExplorationCallback works with sb3_qmix.QMIX, got {type(model).__name__}. Fix: train a QMIX model."
             )
         if getattr(model, "ensemble", None) is None:
             raise ValueError(
@@ -210,7 +209,7 @@ class ExpertExplorationCallback(BaseCallback):
         return True
 
     def _on_training_end(self) -> None:
-        model = self.model
+        model: Any = self.model
         if model.expert_hook == self._expert_hook:
             model.expert_hook = None
         if self._saved_margin is not None:
@@ -276,9 +275,11 @@ class ExpertExplorationCallback(BaseCallback):
         self.n_steps += n_envs
         uncertainty = np.asarray(uncertainty, dtype=np.float64)
         used = np.zeros(n_envs, dtype=bool)
-        warmup = self.model.learning_starts if self.warmup_steps is None else self.warmup_steps
-        self.threshold = self._current_threshold()
-        if self.model.num_timesteps < warmup or not math.isfinite(self.threshold):
+        model: Any = self.model
+        warmup = model.learning_starts if self.warmup_steps is None else self.warmup_steps
+        if model.num_timesteps >= warmup:  # (not before: the adaptive threshold starts from the last window)
+            self.threshold = self._current_threshold()
+        if model.num_timesteps < warmup or not math.isfinite(self.threshold):
             self._remember(uncertainty)
             return actions, used
 
@@ -289,7 +290,7 @@ class ExpertExplorationCallback(BaseCallback):
         self._adapt(int(crossed.sum()), int(free.sum()))
         eligible = crossed.copy()
         if self.query_schedule is not None and eligible.any():
-            keep = float(np.clip(self.query_schedule(self.model._current_progress_remaining), 0.0, 1.0))
+            keep = float(np.clip(self.query_schedule(model._current_progress_remaining), 0.0, 1.0))
             eligible &= self._rng.random(n_envs) < keep
         new = np.flatnonzero(eligible)
         budget = max(int(math.floor(self.max_query_fraction * self.n_steps + 1e-9)) - self.n_queries, 0)
@@ -396,7 +397,9 @@ class ExpertExplorationCallback(BaseCallback):
             return None
         return out[0] if isinstance(out, tuple) else out
 
-    def _valid(self, actions: Any, obs: dict[str, np.ndarray], envs: np.ndarray, shape: tuple[int, ...]) -> tuple[np.ndarray, np.ndarray]:
+    def _valid(
+        self, actions: Any, obs: dict[str, np.ndarray], envs: np.ndarray, shape: tuple[int, ...]
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Validate planner output of ``shape``; :return: int64 actions and a per-env ok mask (failures counted)."""
         try:
             arr = np.asarray(actions)
@@ -407,7 +410,9 @@ class ExpertExplorationCallback(BaseCallback):
             got = getattr(actions, "shape", type(actions).__name__)
             self._fail(envs.size, f"returned actions of shape {got}, expected {shape}")
             return np.zeros(shape, dtype=np.int64), np.zeros(envs.size, dtype=bool)
-        finite = np.isfinite(arr) & (arr == np.round(arr)) if np.issubdtype(arr.dtype, np.floating) else np.ones(arr.shape, bool)
+        finite = (
+            np.isfinite(arr) & (arr == np.round(arr)) if np.issubdtype(arr.dtype, np.floating) else np.ones(arr.shape, bool)
+        )
         ints = np.where(finite, arr, -1).astype(np.int64)
         mask = np.asarray(obs["action_mask"])[envs].astype(bool)  # (k, n_agents, n_actions)
         first = ints if ints.ndim == 2 else ints[:, 0]
@@ -416,7 +421,10 @@ class ExpertExplorationCallback(BaseCallback):
             ok &= ((ints >= 0) & (ints < mask.shape[-1])).all(axis=(1, 2))
         if not ok.all():
             bad = int(np.flatnonzero(~ok)[0])
-            self._fail(int((~ok).sum()), f"action {first[bad].tolist()} for env {int(envs[bad])} is not available under its action mask")
+            self._fail(
+                int((~ok).sum()),
+                f"action {first[bad].tolist()} for env {int(envs[bad])} is not available under its action mask",
+            )
         return ints, ok
 
     @staticmethod

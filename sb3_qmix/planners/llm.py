@@ -574,7 +574,7 @@ class LLMPlanner(BasePlanner):
     :param load_in_8bit: 8-bit weights with bitsandbytes (CUDA only)
     :param use_prefix_cache: reuse the key/value cache of the fixed instructions; False runs
         the whole prompt every time (same result, for checking and for models whose cache
-        cannot be copied)
+        cannot be copied). After changing the weights in place call :meth:`reset_cache`
     :param temperature: softmax temperature when sampling (``predict(deterministic=False)``)
     :param seed: seed of the sampling generator
     :param local_files_only: see :func:`load_causal_lm`
@@ -720,6 +720,10 @@ class LLMPlanner(BasePlanner):
                 f"({self._sliding_window}), which the tree-shaped batch does not emulate. Fix: a more compact "
                 "PlanningPrompt (override describe), or fewer agents."
             )
+
+    def reset_cache(self) -> None:
+        """Forget the cached instruction prefixes; call it after changing the model's weights in place."""
+        self._prefix_cache.clear()
 
     def _prefix_cache_for(self, prefix: list[int], n_rows: int) -> Any:
         """A fresh copy of the prefix's key/value cache, expanded to ``n_rows`` rows."""

@@ -17,9 +17,13 @@ Design choices (see the QMIX docstring for the user-facing summary):
   renormalisation is needed, whereas Bernoulli(0.5) masks halve each member's data and gradient.
   Fixing the weight per episode (not redrawing it per minibatch) matters: redrawn weights average
   out over the many replays of an episode and every member ends up fitting the same data.
-- The ``K`` mixers are one module with stacked weights (:class:`StackedQMixer`): one matrix product
-  for the first layers of all four hypernetworks of all members, then batched products per
-  member. ``benchmarks/ensemble_cost.py`` compares it with a Python loop over ``K`` mixers.
+- Cost: per update each member trains on ``batch_size`` episodes (QMIX: an eighth of its
+  minibatch) resampled from the main minibatch by its weights, reusing the utilities the main
+  update already computed; TD(lambda) targets use a loop-free form (:func:`lambda_returns`).
+  The ``K`` mixers are one module with stacked weights (:class:`StackedQMixer`): one batched
+  product for the four state-reading layers of all members, then one per remaining layer.
+  ``benchmarks/ensemble_cost.py`` measures the throughput against ``K=1`` (about 0.7 with ``K=5``
+  on a 2-core CPU) and the stacked mixers against a Python loop over ``K`` mixers and ``vmap``.
 """
 
 from __future__ import annotations
@@ -70,15 +74,14 @@ class StackedQMixer(nn.Module):
             raise ValueError(f"n_members must be >= 1, got {n_members}.")
         K, N, S, E, H = n_members, n_agents, state_dim, embed_dim, hypernet_dim
         self.n_members, self.n_agents, self.state_dim, self.embed_dim, self.hypernet_dim = K, N, S, E, H
-        # (fan_in, fan_out) of each linear layer, named after QMixer's modules.
+        # (fan_in, fan_out) of each stacked linear layer. The four layers that read the state are one
+        # (S, 2H + 2E) matrix, one matmul; the others are named after QMixer's modules.
+        self.state_layers: dict[str, int] = {"hyper_w1.0": H, "hyper_w2.0": H, "hyper_b2.0": E, "hyper_b1": E}
         self.layers: dict[str, tuple[int, int]] = {
-            "hyper_w1.0": (S, H),
+            "state": (S, 2 * H + 2 * E),
             "hyper_w1.2": (H, N * E),
-            "hyper_b1": (S, E),
-            "hyper_w2.0": (S, H),
             "hyper_w2.2": (H, E),
-            "hyper_b2.0": (S, E),  # V(s)
-            "hyper_b2.2": (E, 1),
+            "hyper_b2.2": (E, 1),  # V(s)
         }
         self._sizes = [size for fan_in, fan_out in self.layers.values() for size in (fan_in * fan_out, fan_out)]
         self.flat = nn.Parameter(th.empty(K, sum(self._sizes)))
@@ -153,10 +156,11 @@ class StackedQMixer(nn.Module):
             weight, bias = w[name]
             return th.baddbmm(bias, x, weight)
 
-        w1 = linear("hyper_w1.2", F.relu(linear("hyper_w1.0", s))).abs().view(K, M, N, E)
-        hidden = F.elu((qs * w1).sum(dim=2) + linear("hyper_b1", s))  # (K, M, E)
-        w2 = linear("hyper_w2.2", F.relu(linear("hyper_w2.0", s))).abs()  # (K, M, E)
-        v = linear("hyper_b2.2", F.relu(linear("hyper_b2.0", s))).squeeze(-1)  # (K, M)
+        h_w1, h_w2, h_v, b1 = linear("state", s).split(list(self.state_layers.values()), dim=-1)
+        w1 = linear("hyper_w1.2", F.relu(h_w1)).abs().view(K, M, N, E)
+        hidden = F.elu((qs * w1).sum(dim=2) + b1)  # (K, M, E)
+        w2 = linear("hyper_w2.2", F.relu(h_w2)).abs()  # (K, M, E)
+        v = linear("hyper_b2.2", F.relu(h_v)).squeeze(-1)  # (K, M)
         return ((hidden * w2).sum(dim=-1) + v).view(lead)
 
     def member(self, k: int) -> QMixer:
@@ -167,11 +171,53 @@ class StackedQMixer(nn.Module):
         """
         mixer = QMixer(self.n_agents, self.state_dim, self.embed_dim, self.hypernet_dim).to(self.flat.device)
         modules = dict(mixer.named_modules())
+        w = self.weights()
+        blocks = {name: (weight[k], bias[k, 0]) for name, (weight, bias) in w.items() if name != "state"}
+        state_w, state_b = w["state"][0][k], w["state"][1][k, 0]
+        start = 0
+        for name, width in self.state_layers.items():
+            blocks[name] = (state_w[:, start : start + width], state_b[start : start + width])
+            start += width
         with th.no_grad():
-            for name, (weight, bias) in self.weights().items():
-                modules[name].weight.copy_(weight[k].T)
-                modules[name].bias.copy_(bias[k, 0])
+            for name, (weight, bias) in blocks.items():
+                modules[name].weight.copy_(weight.T)
+                modules[name].bias.copy_(bias)
         return mixer
+
+
+def lambda_returns(
+    rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor, gamma: float, td_lambda: float
+) -> th.Tensor:
+    """TD(lambda) targets over ``(rows, T)`` episodes without a loop over time.
+
+    Equal to :meth:`sb3_qmix.QMIX._td_targets` (tested): its recursion
+    ``G_t = r_t + gamma (1 - d_t) [(1 - lambda) Q_t + lambda (h_t G_{t+1} + (1 - h_t) Q_t)]``, with
+    ``h_t`` whether step ``t + 1`` is filled, is linear, ``G_t = a_t + c_t G_{t+1}``, so
+    ``G_t = sum_{k >= t} (prod_{t <= j < k} c_j) a_k``, one cumulative product over a ``(T, T)``
+    triangle per row. The ensemble computes targets for ``K`` members on every update, where a
+    Python loop over ``T`` would cost more than the members themselves.
+
+    :param rewards: ``(R, T)`` (scaled) rewards.
+    :param terminated: ``(R, T)`` 1 where the episode really ended.
+    :param filled: ``(R, T)`` 1 on real steps.
+    :param q_next: ``(R, T)`` bootstrap values ``Q_tot_target(s_{t+1})``.
+    :param gamma: discount.
+    :param td_lambda: lambda in [0, 1].
+    :return: ``(R, T)`` targets.
+    """
+    not_done = 1.0 - terminated
+    if td_lambda == 0.0:
+        return rewards + gamma * not_done * q_next
+    T = rewards.shape[1]
+    has_next = th.cat([filled[:, 1:], th.zeros_like(filled[:, :1])], dim=1)  # (R, T)
+    a = rewards + gamma * not_done * (1.0 - td_lambda * has_next) * q_next  # (R, T)
+    c = gamma * td_lambda * not_done * has_next  # (R, T)
+    upper = th.ones(T, T, dtype=th.bool, device=rewards.device).triu()  # [t, j]: j >= t
+    # P[r, t, j] = prod_{t <= i <= j} c_i for j >= t (1 below the diagonal).
+    P = th.where(upper, c.unsqueeze(1), th.ones_like(c).unsqueeze(1)).cumprod(dim=2)  # (R, T, T)
+    # M[r, t, k] = prod_{t <= j < k} c_j for k >= t, else 0.
+    M = th.cat([th.ones_like(P[:, :, :1]), P[:, :, :-1]], dim=2) * upper
+    return (M * a.unsqueeze(1)).sum(dim=2)
 
 
 def clip_grad_norm_per_member_(parameters: list[nn.Parameter], max_norm: float) -> th.Tensor:
@@ -239,7 +285,10 @@ class MixerEnsemble(nn.Module):
         self.target = StackedQMixer(n_members, n_agents, state_dim, embed_dim, hypernet_dim, generator=cpu)
         self.target.load_state_dict(self.members.state_dict())
         self.target.requires_grad_(False)
-        self.optimizer = optimizer_class(self.members.parameters(), lr=lr, **(optimizer_kwargs or {}))
+        optimizer_kwargs = dict(optimizer_kwargs or {})
+        if optimizer_class in (th.optim.Adam, th.optim.AdamW):
+            optimizer_kwargs.setdefault("fused", True)  # one kernel for the whole (K, P) tensor: ~40% faster on CPU
+        self.optimizer = optimizer_class(self.members.parameters(), lr=lr, **optimizer_kwargs)  # type: ignore[call-arg]
 
     def _generator(self, device: th.device) -> th.Generator:
         if device not in self._generators:

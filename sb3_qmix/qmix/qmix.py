@@ -23,7 +23,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
 from sb3_qmix.envs.make import make_ma_vec_env
-from sb3_qmix.qmix.ensemble import MixerEnsemble
+from sb3_qmix.qmix.ensemble import MixerEnsemble, lambda_returns
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
 
 SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
@@ -80,7 +80,8 @@ class QMIX(OffPolicyAlgorithm):
         whose std of ``Q_tot`` at the greedy joint action is ``last_uncertainty`` (1: no ensemble, no cost).
         They train on detached agent utilities with their own optimizer, so the main update is unchanged.
     :param ensemble_kwargs: keyword arguments of :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble`
-        (``embed_dim``, ``hypernet_dim``; the policy's widths by default).
+        (``embed_dim``, ``hypernet_dim``, ``batch_size``, ``optimizer_kwargs``, ...; by default the
+        policy's widths and optimizer, and an eighth of ``batch_size`` episodes per member and update).
     :param expert_margin: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
         agent utilities of expert steps, ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` (0: off).
         :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` sets it while it trains.
@@ -283,20 +284,19 @@ class QMIX(OffPolicyAlgorithm):
         if self.ensemble_size == 1:
             return
         policy = self.policy
-        # An eighth of the minibatch per member keeps K=5 above 0.7 of K=1's throughput (benchmarks/ensemble_cost.py).
-        kwargs = dict(embed_dim=policy.mixer_embed_dim, hypernet_dim=policy.hypernet_dim, batch_size=max(self.batch_size // 8, 1))
-        kwargs.update(self.ensemble_kwargs)
-        # Always hypernetwork mixers, also beside a VDN main mixer: VDN has no weights to disagree on.
-        self.ensemble = MixerEnsemble(
-            self.ensemble_size,
-            policy.n_agents,
-            policy.state_dim,
+        kwargs: dict[str, Any] = dict(
+            embed_dim=policy.mixer_embed_dim,
+            hypernet_dim=policy.hypernet_dim,
             lr=self.lr_schedule(1),
             optimizer_class=policy.optimizer_class,
             optimizer_kwargs=policy.optimizer_kwargs,
+            # An eighth of the minibatch per member keeps K=5 above 0.7 of K=1's throughput (benchmarks/ensemble_cost.py).
+            batch_size=max(self.batch_size // 8, 1),
             seed=self.seed,  # its own generator: the main run draws the same numbers with or without it
-            **kwargs,
-        ).to(self.device)
+        )
+        kwargs.update(self.ensemble_kwargs)
+        # Always hypernetwork mixers, also beside a VDN main mixer: VDN has no weights to disagree on.
+        self.ensemble = MixerEnsemble(self.ensemble_size, policy.n_agents, policy.state_dim, **kwargs).to(self.device)
 
     def _convert_episodic_train_freq(self) -> None:
         # SB3 cannot count episodes across several envs; express the same ratio in vector steps.
@@ -371,8 +371,7 @@ class QMIX(OffPolicyAlgorithm):
 
     def _uncertainty_from_q(self, q: th.Tensor, mask: th.Tensor, state: np.ndarray) -> np.ndarray:
         assert self.ensemble is not None
-        greedy = masked_argmax(q, mask)  # (n_envs, N)
-        q_greedy = q.gather(-1, greedy.unsqueeze(-1)).squeeze(-1)  # (n_envs, N)
+        q_greedy = q.masked_fill(~mask, MASKED_Q).amax(dim=-1)  # (n_envs, N) utilities of the greedy actions
         state_t = th.as_tensor(state, dtype=th.float32, device=self.device)
         return self.ensemble.std(q_greedy, state_t).cpu().numpy() * self._q_unit()
 
@@ -469,7 +468,8 @@ class QMIX(OffPolicyAlgorithm):
             n_filled = batch.filled.sum().clamp(min=1.0)
             loss = td_error.pow(2).sum() / n_filled
             if self.expert_margin > 0.0:
-                margin_loss = self._margin_loss(q[:, :-1], batch.actions, batch.action_mask[:, :-1], batch.expert * batch.filled)
+                expert_steps = batch.expert * batch.filled  # (B, T)
+                margin_loss = self._margin_loss(q[:, :-1], batch.actions, batch.action_mask[:, :-1], expert_steps)
                 loss = loss + self.expert_margin * margin_loss
                 margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
@@ -524,9 +524,9 @@ class QMIX(OffPolicyAlgorithm):
             member_weights = weights.T  # (K, B)
 
         def td_targets(q_tot_next: th.Tensor) -> th.Tensor:  # (K, b, T) -> (K, b, T)
-            # Members folded into the batch axis: _td_targets works on (rows, T).
-            flat = [x.reshape(-1, T) for x in (rewards, terminated, filled, q_tot_next)]
-            return self._td_targets(*flat).view(K, -1, T)
+            # Members folded into the batch axis; the loop-free form of _td_targets (same values).
+            r, d, f, q = (x.reshape(-1, T) for x in (rewards, terminated, filled, q_tot_next))
+            return lambda_returns(r, d, f, q, gamma=self.gamma, td_lambda=self.td_lambda).view(K, -1, T)
 
         return ensemble.train_step(q_taken, q_next, states, filled, td_targets, member_weights, self.max_grad_norm)
 

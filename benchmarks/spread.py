@@ -116,7 +116,7 @@ def main() -> None:
 
     print(f"QMIX {args.policy}, simple_spread N={args.n_agents}, {args.total_timesteps} steps, "
           f"n_envs={model.n_envs}, env={'PettingZoo' if args.pettingzoo else 'VecSimpleSpread'}, overrides={kwargs}")
-    print("| policy | team return (mean ± std, %d episodes) |\n|---|---|" % args.episodes)
+    print(f"| policy | team return (mean ± std, {args.episodes} episodes) |\n|---|---|")
     for name, (mean, std) in results.items():
         print(f"| {name} | {mean:.1f} ± {std:.1f} |")
     random_ret = results["random"][0]

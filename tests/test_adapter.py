@@ -79,7 +79,7 @@ def test_agent_leaving_early_is_masked_and_excluded_from_reward():
 def test_time_limit_is_truncation_and_keeps_last_observation():
     adapter = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=2, max_cycles=3))
     adapter.reset(seed=0)
-    for t in range(3):
+    for _t in range(3):
         obs, _, term, trunc, _ = adapter.step(np.array([1, 2]))
     assert trunc and not term
     # Bootstrapping through the cut needs the real final observation and action mask.

@@ -16,7 +16,8 @@ from toy_envs import HeteroEnv
 from sb3_qmix import QMIX, ExpertExplorationCallback
 from sb3_qmix.envs import ParallelEnvAdapter, make_ma_vec_env
 from sb3_qmix.planners import HungarianPlanner, get_task
-from sb3_qmix.qmix.ensemble import MixerEnsemble, StackedQMixer, lambda_returns
+from sb3_qmix.qmix.ensemble import MixerEnsemble, StackedQMixer
+from sb3_qmix.qmix.returns import lambda_returns
 
 FAST = dict(learning_starts=50, batch_size=4, buffer_size=1_000, target_update_interval=50, policy_kwargs=dict(hidden_dim=16))
 
@@ -475,9 +476,20 @@ def test_ensemble_leaves_the_main_update_unchanged():
     th.testing.assert_close(runs[0][1], runs[1][1])
 
 
+def recursive_lambda_returns(rewards, terminated, filled, q_next, gamma, td_lambda):
+    """Reference: the TD(lambda) recursion written as a loop over time."""
+    targets = th.zeros_like(rewards)
+    next_return = q_next[:, -1]
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        has_next = filled[:, t + 1] if t + 1 < rewards.shape[1] else th.zeros_like(rewards[:, t])
+        tail = has_next * next_return + (1 - has_next) * q_next[:, t]
+        targets[:, t] = rewards[:, t] + gamma * (1 - terminated[:, t]) * ((1 - td_lambda) * q_next[:, t] + td_lambda * tail)
+        next_return = targets[:, t]
+    return targets
+
+
 @pytest.mark.parametrize("td_lambda", [0.0, 0.6, 1.0])
-def test_loop_free_lambda_returns_equal_the_td_targets_of_qmix(td_lambda):
-    model = qmix(ensemble_size=1, td_lambda=td_lambda, gamma=0.9)
+def test_loop_free_lambda_returns_equal_the_recursion(td_lambda):
     gen = th.Generator().manual_seed(0)
     R, T = 6, 7
     rewards, q_next = th.randn(R, T, generator=gen), th.randn(R, T, generator=gen)
@@ -485,7 +497,7 @@ def test_loop_free_lambda_returns_equal_the_td_targets_of_qmix(td_lambda):
     filled = (th.arange(T)[None] < lengths[:, None]).float()
     terminated = th.zeros(R, T)
     terminated[1, 6] = terminated[2, 4] = terminated[3, 1] = 1.0  # some end early, some mid-slot
-    expected = model._td_targets(rewards, terminated, filled, q_next)
+    expected = recursive_lambda_returns(rewards, terminated, filled, q_next, 0.9, td_lambda)
     got = lambda_returns(rewards, terminated, filled, q_next, gamma=0.9, td_lambda=td_lambda)
     th.testing.assert_close(got * filled, expected * filled)
 

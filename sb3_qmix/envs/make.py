@@ -73,10 +73,7 @@ def make_parallel_env(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) ->
     :param env_kwargs: keyword arguments for the factory.
     :return: the env.
     """
-    if isinstance(env, (ParallelEnv, AECEnv)):
-        parallel = env
-    else:
-        parallel = env_factory(env)(**(env_kwargs or {}))
+    parallel = env if isinstance(env, (ParallelEnv, AECEnv)) else env_factory(env)(**(env_kwargs or {}))
     if isinstance(parallel, AECEnv):
         raise TypeError(
             f"{type(parallel).__name__} is an AEC env; QMIX needs a ParallelEnv. Fix: use the module's "

@@ -201,7 +201,7 @@ class AttnAgent(AgentNetwork):
         if self.padded_dim > obs.shape[-1]:
             obs = F.pad(obs, (0, self.padded_dim - obs.shape[-1]))
         out, start = [], 0
-        for (_, count, size), embed in zip(self.layout, self.embeds):
+        for (_, count, size), embed in zip(self.layout, self.embeds, strict=False):
             group = obs[:, start : start + count * size].reshape(obs.shape[0], count, size)  # (M, count, size)
             out.append(embed(group))
             start += count * size

@@ -19,7 +19,7 @@ Design choices (see the QMIX docstring for the user-facing summary):
   out over the many replays of an episode and every member ends up fitting the same data.
 - Cost: per update each member trains on ``batch_size`` episodes (QMIX: an eighth of its
   minibatch) resampled from the main minibatch by its weights, reusing the utilities the main
-  update already computed; TD(lambda) targets use a loop-free form (:func:`lambda_returns`).
+  update already computed; TD(lambda) targets use a loop-free form (:func:`sb3_qmix.qmix.returns.lambda_returns`).
   The ``K`` mixers are one module with stacked weights (:class:`StackedQMixer`): one batched
   product for the four state-reading layers of all members, then one per remaining layer.
   ``benchmarks/ensemble_cost.py`` measures the throughput against ``K=1`` (about 0.7 with ``K=5``
@@ -183,41 +183,6 @@ class StackedQMixer(nn.Module):
                 modules[name].weight.copy_(weight.T)
                 modules[name].bias.copy_(bias)
         return mixer
-
-
-def lambda_returns(
-    rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor, gamma: float, td_lambda: float
-) -> th.Tensor:
-    """TD(lambda) targets over ``(rows, T)`` episodes without a loop over time.
-
-    Equal to :meth:`sb3_qmix.QMIX._td_targets` (tested): its recursion
-    ``G_t = r_t + gamma (1 - d_t) [(1 - lambda) Q_t + lambda (h_t G_{t+1} + (1 - h_t) Q_t)]``, with
-    ``h_t`` whether step ``t + 1`` is filled, is linear, ``G_t = a_t + c_t G_{t+1}``, so
-    ``G_t = sum_{k >= t} (prod_{t <= j < k} c_j) a_k``, one cumulative product over a ``(T, T)``
-    triangle per row. The ensemble computes targets for ``K`` members on every update, where a
-    Python loop over ``T`` would cost more than the members themselves.
-
-    :param rewards: ``(R, T)`` (scaled) rewards.
-    :param terminated: ``(R, T)`` 1 where the episode really ended.
-    :param filled: ``(R, T)`` 1 on real steps.
-    :param q_next: ``(R, T)`` bootstrap values ``Q_tot_target(s_{t+1})``.
-    :param gamma: discount.
-    :param td_lambda: lambda in [0, 1].
-    :return: ``(R, T)`` targets.
-    """
-    not_done = 1.0 - terminated
-    if td_lambda == 0.0:
-        return rewards + gamma * not_done * q_next
-    T = rewards.shape[1]
-    has_next = th.cat([filled[:, 1:], th.zeros_like(filled[:, :1])], dim=1)  # (R, T)
-    a = rewards + gamma * not_done * (1.0 - td_lambda * has_next) * q_next  # (R, T)
-    c = gamma * td_lambda * not_done * has_next  # (R, T)
-    upper = th.ones(T, T, dtype=th.bool, device=rewards.device).triu()  # [t, j]: j >= t
-    # P[r, t, j] = prod_{t <= i <= j} c_i for j >= t (1 below the diagonal).
-    P = th.where(upper, c.unsqueeze(1), th.ones_like(c).unsqueeze(1)).cumprod(dim=2)  # (R, T, T)
-    # M[r, t, k] = prod_{t <= j < k} c_j for k >= t, else 0.
-    M = th.cat([th.ones_like(P[:, :, :1]), P[:, :, :-1]], dim=2) * upper
-    return (M * a.unsqueeze(1)).sum(dim=2)
 
 
 def clip_grad_norm_per_member_(parameters: list[nn.Parameter], max_norm: float) -> th.Tensor:

@@ -23,8 +23,9 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
 from sb3_qmix.envs.make import make_ma_vec_env
-from sb3_qmix.qmix.ensemble import MixerEnsemble, lambda_returns
+from sb3_qmix.qmix.ensemble import MixerEnsemble
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
+from sb3_qmix.qmix.returns import lambda_returns
 
 SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
 
@@ -259,11 +260,10 @@ class QMIX(OffPolicyAlgorithm):
             self.max_episode_length = self._env_attr("max_episode_length") or DEFAULT_EPISODE_LENGTH
         if self.agent_names is None:
             self.agent_names = self._env_attr("possible_agents")
-        if self.policy_class is AttnPolicy or issubclass(self.policy_class, AttnPolicy):
-            if "entity_layout" not in self.policy_kwargs:
-                layout = self._env_attr("entity_layout")
-                if layout is not None:
-                    self.policy_kwargs["entity_layout"] = layout
+        if issubclass(self.policy_class, AttnPolicy) and "entity_layout" not in self.policy_kwargs:
+            layout = self._env_attr("entity_layout")
+            if layout is not None:
+                self.policy_kwargs["entity_layout"] = layout
         self.replay_buffer_kwargs.setdefault("max_episode_length", self.max_episode_length)
         if self.ensemble_size > 1:
             self.replay_buffer_kwargs.setdefault("n_bootstrap", self.ensemble_size)
@@ -550,25 +550,12 @@ class QMIX(OffPolicyAlgorithm):
         return (per_step * weights).sum() / weights.sum().clamp(min=1.0)
 
     def _td_targets(self, rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor) -> th.Tensor:
-        """One-step or TD(lambda) targets over ``(B, T)`` episodes.
+        """One-step (``td_lambda=0``) or TD(lambda) targets over ``(B, T)`` episodes.
 
         ``G_t = r_t + gamma * (1 - terminated_t) * ((1 - lambda) * Q_next_t + lambda * G_{t+1})``, where
-        the last filled step of a slot bootstraps from ``Q_next`` alone (pymarl2's TD(lambda)).
+        the last filled step of a slot bootstraps from ``Q_next`` alone (see :func:`~sb3_qmix.qmix.returns.lambda_returns`).
         """
-        not_done = 1.0 - terminated
-        if self.td_lambda == 0.0:
-            return rewards + self.gamma * not_done * q_next
-        targets = th.zeros_like(rewards)
-        next_return = q_next[:, -1]
-        for t in range(rewards.shape[1] - 1, -1, -1):
-            # Beyond the episode (padding) the lambda-return has no successor: use Q_next there.
-            has_next = filled[:, t + 1] if t + 1 < rewards.shape[1] else th.zeros_like(rewards[:, t])
-            blended = (1 - self.td_lambda) * q_next[:, t] + self.td_lambda * (
-                has_next * next_return + (1 - has_next) * q_next[:, t]
-            )
-            targets[:, t] = rewards[:, t] + self.gamma * not_done[:, t] * blended
-            next_return = targets[:, t]
-        return targets
+        return lambda_returns(rewards, terminated, filled, q_next, gamma=self.gamma, td_lambda=self.td_lambda)
 
     # ------------------------------------------------------------------ predicting
     def predict(  # type: ignore[override]
@@ -589,7 +576,9 @@ class QMIX(OffPolicyAlgorithm):
             hidden state (``None`` for feed-forward policies).
         """
         if not isinstance(observation, dict):
-            raise TypeError(f"QMIX.predict takes the adapter's Dict observation or {{agent: obs}}, got {type(observation).__name__}.")
+            raise TypeError(
+                f"QMIX.predict takes the adapter's Dict observation or {{agent: obs}}, got {type(observation).__name__}."
+            )
         pettingzoo_dict = "obs" not in observation
         if pettingzoo_dict:
             observation = self._from_agent_dict(observation)

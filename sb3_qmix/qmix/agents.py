@@ -197,11 +197,11 @@ class AttnAgent(AgentNetwork):
         self.head = nn.Sequential(nn.Linear(embed_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, n_actions))
 
     def tokens(self, obs: th.Tensor) -> th.Tensor:
-        """Entity tokens: ``(M, obs_dim) -> (M, 1 + n_entities, embed_dim)`` (id token not added yet)."""
+        """Entity tokens: ``(M, obs_dim) -> (M, n_entities, embed_dim)`` (the id token is prepended by forward)."""
         if self.padded_dim > obs.shape[-1]:
             obs = F.pad(obs, (0, self.padded_dim - obs.shape[-1]))
         out, start = [], 0
-        for (_, count, size), embed in zip(self.layout, self.embeds, strict=False):
+        for (_, count, size), embed in zip(self.layout, self.embeds, strict=True):
             group = obs[:, start : start + count * size].reshape(obs.shape[0], count, size)  # (M, count, size)
             out.append(embed(group))
             start += count * size

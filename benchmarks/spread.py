@@ -22,19 +22,7 @@ from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_qmix import QMIX
 from sb3_qmix.envs import VecSimpleSpread, make_ma_vec_env
-from sb3_qmix.planners import HungarianPlanner
-
-
-class RandomPolicy:
-    """Uniform over available actions, with SB3's ``predict`` signature."""
-
-    def __init__(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        mask = observation["action_mask"].astype(bool)
-        noise = np.where(mask, self.rng.random(mask.shape), -1.0)
-        return noise.argmax(-1), state
+from sb3_qmix.planners import HungarianPlanner, RandomPlanner
 
 
 def raw_pettingzoo_rate(n_agents: int, seconds: float) -> float:
@@ -107,7 +95,7 @@ def main() -> None:
 
     results = {
         "QMIX": evaluate(model, args.n_agents, args.episodes),
-        "random": evaluate(RandomPolicy(args.seed), args.n_agents, args.episodes),
+        "random": evaluate(RandomPlanner(args.seed), args.n_agents, args.episodes),
         "Hungarian, no velocity lead": evaluate(HungarianPlanner(velocity_lead=False), args.n_agents, args.episodes),
         "Hungarian, velocity lead": evaluate(HungarianPlanner(velocity_lead=True), args.n_agents, args.episodes),
     }

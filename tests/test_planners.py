@@ -351,3 +351,16 @@ def test_astar_scales_to_more_agents():
     astar_return, astar_collisions = run_episodes(AStarPlanner(), range(3), n_agents=5)
     random_return, _ = run_episodes(None, range(3), n_agents=5)
     assert astar_return > random_return + 50 and astar_collisions < 5
+
+
+def test_random_planner_is_uniform_over_available_actions_only():
+    from sb3_qmix.planners import RandomPlanner
+
+    mask = np.zeros((200, 2, 5), dtype=np.int8)
+    mask[:, 0, [1, 3]] = 1
+    mask[:, 1, :] = 1
+    actions, _ = RandomPlanner(seed=0).predict({"action_mask": mask})
+    assert set(actions[:, 0].tolist()) == {1, 3}
+    assert set(actions[:, 1].tolist()) == {0, 1, 2, 3, 4}
+    single, _ = RandomPlanner(seed=0).predict({"action_mask": mask[0]})
+    assert single.shape == (2,)

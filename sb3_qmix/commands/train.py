@@ -6,8 +6,6 @@ import argparse
 import os
 import time
 
-import numpy as np
-
 POLICIES = ("AttnPolicy", "MlpPolicy", "RnnPolicy")  # QMIX.policy_aliases, without importing torch for --help
 
 
@@ -36,17 +34,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return parser
 
 
-class _UniformRandom:
-    """Uniform over available actions, with SB3's ``predict`` signature."""
-
-    def __init__(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):  # noqa: ANN001
-        noise = np.where(observation["action_mask"].astype(bool), self.rng.random(observation["action_mask"].shape), -1.0)
-        return noise.argmax(-1), state
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the training job.
 
@@ -57,6 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from stable_baselines3.common.evaluation import evaluate_policy
 
     from sb3_qmix.envs import make_ma_vec_env
+    from sb3_qmix.planners import RandomPlanner
     from sb3_qmix.qmix import QMIX
 
     th.set_num_threads(args.threads)
@@ -75,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
         eval_env = make_ma_vec_env(args.env, n_envs=1, seed=10_000, env_kwargs=env_kwargs)
         return evaluate_policy(policy, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
 
-    rows = [("QMIX", *score(model)), ("uniform random", *score(_UniformRandom(args.seed)))]
+    rows = [("QMIX", *score(model)), ("uniform random", *score(RandomPlanner(args.seed)))]
     if args.env == "simple_spread_v3":
         from sb3_qmix.planners import HungarianPlanner
 

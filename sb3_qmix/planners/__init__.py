@@ -10,6 +10,7 @@ from sb3_qmix.planners.astar import AStarPlanner
 from sb3_qmix.planners.base import BasePlanner, check_actions, masked_argmin
 from sb3_qmix.planners.greedy import HungarianPlanner, hungarian_assignment
 from sb3_qmix.planners.prompts import AnswerParseError, ConversationTemplate, PlannerError, PlanningPrompt, Prompt
+from sb3_qmix.planners.random import RandomPlanner
 from sb3_qmix.planners.server import OpenAIPlanner
 from sb3_qmix.planners.tasks import (
     PointMassDynamics,
@@ -43,6 +44,7 @@ __all__ = [
     "PlanningPrompt",
     "PointMassDynamics",
     "Prompt",
+    "RandomPlanner",
     "SimpleSpreadTask",
     "TaskAdapter",
     "WorldView",

@@ -152,11 +152,19 @@ class EntityAttentionBlock(nn.Module):
         """
         M, L, E = x.shape
         H, d = self.n_heads, self.head_dim
-        q, k, v = self.qkv(x).view(M, L, 3, H, d).unbind(2)  # each (M, L, H, d)
         if first_only:
-            q, x = q[:, :1], x[:, :1]
-        scores = th.einsum("mqhd,mkhd->mhqk", q, k) * d**-0.5  # (M, H, Lq, L)
-        attended = th.einsum("mhqk,mkhd->mqhd", th.softmax(scores, dim=-1), v).reshape(M, -1, E)
+            # One query per row: project it alone, then broadcast-multiply and sum (no tiny batched
+            # matmuls), with the softmax over a non-innermost axis, which CPU kernels vectorise well.
+            w, b = self.qkv.weight, self.qkv.bias
+            q = F.linear(x[:, 0], w[:E], b[:E]).view(M, 1, H, d)
+            k, v = F.linear(x, w[E:], b[E:]).view(M, L, 2, H, d).unbind(2)  # each (M, L, H, d)
+            x = x[:, :1]
+            scores = (q * k).sum(-1) * d**-0.5  # (M, L, H)
+            attended = (th.softmax(scores, dim=1).unsqueeze(-1) * v).sum(1).reshape(M, 1, E)  # (M, 1, E)
+        else:
+            q, k, v = self.qkv(x).view(M, L, 3, H, d).unbind(2)  # each (M, L, H, d)
+            scores = th.einsum("mqhd,mkhd->mhqk", q, k) * d**-0.5  # (M, H, L, L)
+            attended = th.einsum("mhqk,mkhd->mqhd", th.softmax(scores, dim=-1), v).reshape(M, L, E)
         x = self.norm1(x + self.out(attended))
         return self.norm2(x + self.ff(x))
 

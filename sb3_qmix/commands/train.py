@@ -50,7 +50,13 @@ def run(args: argparse.Namespace) -> int:
     th.set_num_threads(args.threads)
     env_kwargs = dict(N=args.n_agents) if args.env == "simple_spread_v3" else None
     os.makedirs(args.log_dir, exist_ok=True)
-    model = QMIX(args.policy, args.env, env_kwargs=env_kwargs, seed=args.seed, verbose=1, tensorboard_log=args.log_dir)
+    try:  # TensorBoard logs only where it is installed (the `dev` extra brings it)
+        import tensorboard  # noqa: F401
+
+        tensorboard_log: str | None = args.log_dir
+    except ImportError:
+        tensorboard_log = None
+    model = QMIX(args.policy, args.env, env_kwargs=env_kwargs, seed=args.seed, verbose=1, tensorboard_log=tensorboard_log)
     print(f"Training QMIX {args.policy} on {args.env} for {args.total_timesteps} steps ({model.n_envs} envs)")
     start = time.perf_counter()
     model.learn(args.total_timesteps, progress_bar=args.progress, log_interval=100)

@@ -72,5 +72,6 @@ def test_vdn_settles_on_the_suboptimal_policy(policy):
 @pytest.mark.parametrize("seed", [1, 2, 3, 4])
 @pytest.mark.parametrize("policy", ["MlpPolicy", "RnnPolicy", "AttnPolicy"])
 def test_two_step_results_hold_across_seeds(policy, seed):
-    assert train_two_step(policy, "qmix", seed=seed) == OPTIMAL_RETURN
-    assert train_two_step(policy, "vdn", seed=seed) == VDN_RETURN
+    # 2,000 steps: at 1,000 (enough for seed 0) QMIX-Mlp still sits at 7 on seeds 2 and 3.
+    assert train_two_step(policy, "qmix", seed=seed, steps=2_000) == OPTIMAL_RETURN
+    assert train_two_step(policy, "vdn", seed=seed, steps=2_000) == VDN_RETURN

@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import copy
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -17,21 +15,7 @@ import pytest
 from sb3_qmix.finetune import collect_expert_dataset, make_record, read_dataset
 from sb3_qmix.planners import AStarPlanner, BasePlanner, PlanningPrompt
 
-
-@pytest.fixture(autouse=True)
-def no_network(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Fail any connection that leaves the machine: collecting and fine-tuning never download."""
-    real_connect = socket.socket.connect
-
-    def guarded(self: socket.socket, address: Any) -> None:
-        host = address[0] if isinstance(address, tuple) else str(address)
-        loopback = isinstance(host, str) and (host.startswith("127.") or host in ("localhost", "::1"))
-        if not loopback and self.family != socket.AF_UNIX:
-            raise AssertionError(f"network access to {address!r} during a test")
-        return real_connect(self, address)
-
-    monkeypatch.setattr(socket.socket, "connect", guarded)
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+pytestmark = pytest.mark.usefixtures("no_network")  # see conftest.py
 
 
 class ConstantPlanner(BasePlanner):

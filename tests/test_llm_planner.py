@@ -5,10 +5,8 @@ The real default model (Gemma 3 270M from PyPI) is exercised by the ``slow`` tes
 
 from __future__ import annotations
 
-import socket
 import subprocess
 import sys
-from typing import Any
 
 import numpy as np
 import pytest
@@ -28,21 +26,7 @@ from sb3_qmix.planners.llm import (  # noqa: E402
 )
 from sb3_qmix.planners.prompts import CONVERSATION_TEMPLATES, ConversationTemplate, conversation_template  # noqa: E402
 
-
-@pytest.fixture(autouse=True)
-def no_network(monkeypatch: pytest.MonkeyPatch) -> None:
-    """Fail any connection that leaves the machine: the planner must never download."""
-    real_connect = socket.socket.connect
-
-    def guarded(self: socket.socket, address: Any) -> None:
-        host = address[0] if isinstance(address, tuple) else str(address)
-        loopback = isinstance(host, str) and (host.startswith("127.") or host in ("localhost", "::1"))
-        if not loopback and self.family != socket.AF_UNIX:
-            raise AssertionError(f"network access to {address!r} during a test")
-        return real_connect(self, address)
-
-    monkeypatch.setattr(socket.socket, "connect", guarded)
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+pytestmark = pytest.mark.usefixtures("no_network")  # see conftest.py
 
 
 @pytest.fixture(scope="module")

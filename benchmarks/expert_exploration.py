@@ -26,7 +26,6 @@ Outputs: a CSV of the curves (``--csv``), a PNG of mean and 95% t-interval over 
 from __future__ import annotations
 
 import argparse
-import ast
 import concurrent.futures
 import csv
 import multiprocessing
@@ -34,25 +33,15 @@ import time
 
 import numpy as np
 import torch as th
+from common import parse_overrides
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_qmix import QMIX, ExpertExplorationCallback
 from sb3_qmix.envs import make_ma_vec_env
-from sb3_qmix.planners import AStarPlanner, HungarianPlanner
+from sb3_qmix.planners import AStarPlanner, HungarianPlanner, RandomPlanner
 
 ARM_NAMES = {"qmix": "QMIX", "expert": "QMIX + A*", "margin": "QMIX + A* + margin"}
-
-
-class RandomPolicy:
-    """Uniform over available actions, with SB3's ``predict`` signature."""
-
-    def __init__(self, seed: int) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        mask = observation["action_mask"].astype(bool)
-        return np.where(mask, self.rng.random(mask.shape), -1.0).argmax(-1), state
 
 
 def evaluate(policy, n_agents: int, episodes: int) -> float:
@@ -86,17 +75,6 @@ class PeriodicEval(BaseCallback):
         if self.num_timesteps >= self._next:
             self._eval()
         return True
-
-
-def parse_overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
 
 
 def run_one(args: argparse.Namespace, seed: int, arm: str, overrides: dict) -> dict:
@@ -191,7 +169,7 @@ def main() -> None:
         futures = [pool.submit(run_one, args, seed, arm, overrides) for seed, arm in jobs]
         # Baselines in the parent while the workers train: same episodes as the curves and the final eval.
         refs = {}
-        for name, make in (("uniform random", lambda: RandomPolicy(0)), ("Hungarian scripted", HungarianPlanner)):
+        for name, make in (("uniform random", lambda: RandomPlanner(0)), ("Hungarian scripted", HungarianPlanner)):
             refs[name] = (evaluate(make(), args.n_agents, args.eval_episodes), evaluate(make(), args.n_agents, args.episodes))
         results = [f.result() for f in futures]
     wall = time.perf_counter() - wall

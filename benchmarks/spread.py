@@ -12,11 +12,11 @@ updates included) beside the raw step rates of PettingZoo's simple_spread and of
 from __future__ import annotations
 
 import argparse
-import ast
 import time
 
 import numpy as np
 import torch as th
+from common import parse_overrides
 from mpe2 import simple_spread_v3
 from stable_baselines3.common.evaluation import evaluate_policy
 
@@ -54,17 +54,6 @@ def evaluate(policy, n_agents: int, episodes: int) -> tuple[float, float]:
     env = make_ma_vec_env("simple_spread_v3", n_envs=1, seed=10_000, env_kwargs=dict(N=n_agents))
     mean, std = evaluate_policy(policy, env, n_eval_episodes=episodes, deterministic=True)
     return float(mean), float(std)
-
-
-def parse_overrides(items: list[str]) -> dict:
-    out = {}
-    for item in items:
-        key, _, value = item.partition("=")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
 
 
 def main() -> None:

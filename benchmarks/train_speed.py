@@ -1,0 +1,115 @@
+"""Training speed of QMIX on VecSimpleSpread: env steps/s and wall time to a target team return.
+
+    python benchmarks/train_speed.py                                   # the fast preset, 5M steps
+    python benchmarks/train_speed.py --total-timesteps 1000000 --set gradient_steps=16
+    py-spy record -f raw -o prof.txt -- python benchmarks/train_speed.py --total-timesteps 500000  # profile
+
+The clock starts when the process does (a cold start: imports and model construction included)
+and excludes only the periodic evaluations, which run on a separate ``VecSimpleSpread`` (same
+dynamics as mpe2, verified step by step in the tests) with greedy actions. Prints one line per evaluation and a summary: throughput, the update-to-data ratio
+(gradient updates of ``batch_size`` episodes per collected episode), and the training wall
+time at which the evaluation return first reached ``--target``; the final model is also
+evaluated on mpe2's own simple_spread (100 episodes).
+"""
+
+from __future__ import annotations
+
+import time
+
+PROCESS_START = time.perf_counter()  # before the heavy imports: the clock of a cold start
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+
+import torch as th  # noqa: E402
+from common import parse_overrides  # noqa: E402
+from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
+from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
+from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
+
+from sb3_qmix import QMIX  # noqa: E402
+from sb3_qmix.envs import VecSimpleSpread, make_ma_vec_env  # noqa: E402
+
+#: the preset this benchmark measures: 64 worlds, one update of 32 episodes per 8 collected episodes
+FAST_PRESET = dict(n_envs=64, train_freq=(25, "step"), gradient_steps=8, learning_starts=10_000)
+
+
+class TimedEvaluation(BaseCallback):
+    """Evaluate every ``eval_freq`` env steps; keep a clock of training time that excludes evaluation."""
+
+    def __init__(self, eval_env: VecMonitor, eval_freq: int, episodes: int, target: float, start: float) -> None:
+        super().__init__()
+        self.eval_env, self.eval_freq, self.episodes, self.target = eval_env, eval_freq, episodes, target
+        self.start, self.eval_seconds, self.next_eval = start, 0.0, eval_freq
+        self.rows: list[dict[str, float]] = []
+        self.time_to_target: float | None = None
+
+    def train_seconds(self) -> float:
+        return time.perf_counter() - self.start - self.eval_seconds
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.next_eval:
+            self.next_eval += self.eval_freq
+            self.evaluate()
+        return True
+
+    def evaluate(self) -> None:
+        began, seconds = time.perf_counter(), self.train_seconds()
+        mean, std = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.episodes, deterministic=True)
+        self.eval_seconds += time.perf_counter() - began
+        row = dict(timesteps=self.num_timesteps, train_seconds=round(seconds, 1), mean=round(float(mean), 2), std=round(float(std), 2))
+        self.rows.append(row)
+        if self.time_to_target is None and mean >= self.target:
+            self.time_to_target = seconds
+        print(json.dumps(row), flush=True)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--policy", default="MlpPolicy")
+    parser.add_argument("--total-timesteps", type=int, default=5_000_000)
+    parser.add_argument("--n-agents", type=int, default=3)
+    parser.add_argument("--target", type=float, default=-34.0, help="team return whose first reach is timed")
+    parser.add_argument("--eval-freq", type=int, default=250_000)
+    parser.add_argument("--eval-episodes", type=int, default=200)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="QMIX keyword overrides of the preset")
+    args = parser.parse_args()
+    th.set_num_threads(args.threads)
+
+    kwargs = {**FAST_PRESET, **parse_overrides(args.set)}
+    start = PROCESS_START
+    model = QMIX(args.policy, "simple_spread_v3", env_kwargs=dict(N=args.n_agents), seed=args.seed, **kwargs)
+    eval_env = VecMonitor(VecSimpleSpread(n_envs=args.eval_episodes, N=args.n_agents, seed=10_000))
+    timer = TimedEvaluation(eval_env, args.eval_freq, args.eval_episodes, args.target, start)
+    model.learn(args.total_timesteps, callback=timer)
+    train_seconds = timer.train_seconds()
+    if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:
+        timer.evaluate()
+
+    # The final model once more on mpe2 itself (PettingZoo, not the port), as benchmarks/spread.py evaluates.
+    mpe2_env = make_ma_vec_env("simple_spread_v3", n_envs=1, seed=10_000, env_kwargs=dict(N=args.n_agents))
+    mpe2_mean, mpe2_std = evaluate_policy(model, mpe2_env, n_eval_episodes=100, deterministic=True)
+
+    episodes = model.num_timesteps / model.max_episode_length
+    summary = dict(
+        policy=args.policy,
+        settings=kwargs,
+        threads=args.threads,
+        total_timesteps=model.num_timesteps,
+        train_seconds=round(train_seconds, 1),
+        steps_per_second=round(model.num_timesteps / train_seconds),
+        updates=model._n_updates,
+        updates_per_episode=round(model._n_updates / episodes, 3),
+        final_return=timer.rows[-1]["mean"],
+        best_return=max(row["mean"] for row in timer.rows),
+        final_return_mpe2=f"{mpe2_mean:.1f} ± {mpe2_std:.1f} (100 episodes)",
+        target=args.target,
+        seconds_to_target=None if timer.time_to_target is None else round(timer.time_to_target, 1),
+    )
+    print(json.dumps(summary))
+
+
+if __name__ == "__main__":
+    main()

@@ -112,6 +112,7 @@ def main() -> None:
         "Hungarian, no velocity lead": HungarianPlanner(velocity_lead=False),
         "Hungarian, velocity lead": HungarianPlanner(velocity_lead=True),
         "A* (prioritised space-time)": AStarPlanner(),
+        "A*, single-agent (paper: nearest landmark, blind to others)": AStarPlanner(coordinated=False),
     }
     policies: dict[str, tuple[Policy, BasePlanner | None]] = {"random": (random_policy, None)}
     policies.update({name: (planner_policy(planner), planner) for name, planner in planners.items()})

@@ -316,6 +316,27 @@ def test_astar_separates_agents_on_close_landmarks():
     assert np.linalg.norm(final_goals - landmarks, axis=-1).min() < 0.05  # one agent still covers its landmark
 
 
+def test_single_agent_astar_is_blind_to_the_others():
+    # both agents are nearest to landmark 0; the coordinated planner splits them, the paper's
+    # single-agent A* sends both there and plans straight through the other agent
+    agent_pos = np.array([[-0.4, 0.0], [0.4, 0.0]])
+    landmarks = np.array([[0.0, 0.0], [0.0, 0.9]])
+    obs = make_obs(agent_pos, np.zeros((2, 2)), landmarks)
+    single = AStarPlanner(coordinated=False)
+    view = single.task.parse(obs)
+    from sb3_qmix.planners.astar import nearest_landmarks
+
+    np.testing.assert_allclose(nearest_landmarks(view)[0], [[0.0, 0.0], [0.0, 0.0]])
+    coordinated_actions, _ = AStarPlanner().predict({"obs": obs})
+    single_actions, _ = single.predict({"obs": obs})
+    assert single_actions.tolist() == [[RIGHT, LEFT]]  # both head for landmark 0
+    assert UP in coordinated_actions[0].tolist()  # one of them is sent to landmark 1 instead
+    # and its paths ignore each other: agent 1 starts in agent 0's way and is not routed around
+    (paths,), _ = single.plan_paths(np.array([[-0.6, 0.0], [0.0, 0.0]])[None], np.array([[0.6, 0.0], [0.0, 0.0]])[None])
+    route = single._centres[paths[0]]
+    assert np.linalg.norm(route - [0.0, 0.0], axis=-1).min() < 0.1
+
+
 def test_astar_never_falls_back_to_random(monkeypatch):
     def forbidden(*args, **kwargs):
         raise AssertionError("planners must not use randomness")

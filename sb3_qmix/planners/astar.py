@@ -25,7 +25,17 @@ import numpy as np
 
 from sb3_qmix.planners.base import BasePlanner, masked_argmin
 from sb3_qmix.planners.greedy import assigned_goals
-from sb3_qmix.planners.tasks import TaskLike
+from sb3_qmix.planners.tasks import TaskLike, WorldView
+
+
+def nearest_landmarks(view: WorldView) -> np.ndarray:
+    """Each agent's nearest landmark, whatever the others aim at (the paper's single-agent goals).
+
+    :param view: the world view
+    :return: goal positions, shape (n_envs, n_agents, 2)
+    """
+    dist = np.linalg.norm(view.agent_pos[:, :, None] - view.landmark_pos[:, None], axis=-1)  # (E, N, L)
+    return np.take_along_axis(view.landmark_pos, dist.argmin(axis=-1)[..., None], axis=1)
 
 
 class AStarPlanner(BasePlanner):
@@ -44,6 +54,9 @@ class AStarPlanner(BasePlanner):
     :param max_expansions: node budget per search; when spent, the path to the expanded
         node closest to the goal is used (deterministic, no random fallback)
     :param control_horizon: env steps predicted when comparing actions against the path
+    :param coordinated: True (default): the multi-agent planner above. False: the paper's
+        single-agent A*, every agent planned alone towards its nearest landmark, blind to the
+        others (no assignment, no reservations), for the multi- vs single-agent ablation
     """
 
     def __init__(
@@ -56,8 +69,10 @@ class AStarPlanner(BasePlanner):
         conflict_penalty: float = 5.0,
         max_expansions: int = 500,
         control_horizon: int = 3,
+        coordinated: bool = True,
     ) -> None:
         super().__init__(task)
+        self.coordinated = bool(coordinated)
         lo, hi = bounds
         if not hi > lo or cell_size <= 0:
             raise ValueError(f"need bounds lo < hi and cell_size > 0, got bounds={bounds}, cell_size={cell_size}")
@@ -207,6 +222,9 @@ class AStarPlanner(BasePlanner):
             env_paths: list[list[int]] = [[] for _ in range(n_agents)]
             for rank, i in enumerate(orders[e]):
                 goal, free_from = goal_cells[e][i], 0
+                if not self.coordinated:  # alone on the grid: no reservations to respect or write
+                    env_paths[i] = self._search(starts[e][i], goal, self._empty_table, 0)
+                    continue
                 if rank > 0:
                     final = table[T * S : T * S + GG]  # layout once everyone planned so far has arrived
                     if final[goal]:  # landmark crowded: aim at the nearest cell left free
@@ -226,7 +244,7 @@ class AStarPlanner(BasePlanner):
 
     def _plan(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
         view = self.task.parse(obs)
-        goals = assigned_goals(view)  # (E, N, 2)
+        goals = assigned_goals(view) if self.coordinated else nearest_landmarks(view)  # (E, N, 2)
         n_envs, n_agents, _ = goals.shape
         H = self.control_horizon
         ticks = np.arange(1, H + 1) * self.ticks_per_step  # plan ticks at env steps 1..H, (H,)

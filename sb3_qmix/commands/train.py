@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import argparse
 import os
+import sys
 import time
+from typing import Any
 
 POLICIES = ("AttnPolicy", "MlpPolicy", "RnnPolicy")  # QMIX.policy_aliases, without importing torch for --help
 
@@ -19,36 +21,95 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "train",
         help="train QMIX (default: AttnPolicy on simple_spread N=3) and save it",
         description="Train QMIX, print progress and the final evaluation (team return over --eval-episodes "
-        "episodes of the real mpe2 env, beside a random and a scripted Hungarian policy), save the model.",
+        "episodes of the real mpe2 env, beside a random and a scripted Hungarian policy), save the model. "
+        "Without CONFIG the built-in config is used (AttnPolicy, simple_spread N=3, 200k steps); a CONFIG.yaml "
+        "(see examples/configs/) replaces it, and the flags below override either. The evaluation curve goes "
+        "to LOG_DIR/eval.csv.",
     )
-    parser.add_argument("--env", default="simple_spread_v3", help="mpe2 name, built-in name or package.module:factory")
-    parser.add_argument("--n-agents", type=int, default=3, help="N for simple_spread")
-    parser.add_argument("--policy", default="AttnPolicy", choices=POLICIES)
-    parser.add_argument("--total-timesteps", type=int, default=200_000)
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--log-dir", default="runs/qmix", help="where model.zip and TensorBoard logs go")
-    parser.add_argument("--eval-episodes", type=int, default=100)
+    parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml", help="experiment config (YAML)")
+    parser.add_argument("--env", default=None, help="mpe2 name, built-in name or package.module:factory")
+    parser.add_argument("--n-agents", type=int, default=None, help="N for simple_spread (default 3)")
+    parser.add_argument("--policy", default=None, choices=POLICIES)
+    parser.add_argument("--total-timesteps", type=int, default=None, help="env steps (built-in config: 200000)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (built-in config: 0)")
+    parser.add_argument("--log-dir", default="runs/qmix", help="where model.zip, eval.csv and TensorBoard logs go")
+    parser.add_argument("--eval-episodes", type=int, default=None, help="episodes of the final evaluation (default 100)")
+    parser.add_argument("--eval-freq", type=int, default=None, help="env steps between points of eval.csv (0: no curve)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
     parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    parser.add_argument(
+        "--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
+        help="override config entries, e.g. algorithm.learning_rate=5e-4 policy_kwargs.embed_dim=64",
+    )  # fmt: skip
     parser.set_defaults(func=run)
     return parser
+
+
+def _set(data: dict[str, Any], dotted: str, value: Any) -> None:
+    keys = dotted.split(".")
+    node = data
+    for key in keys[:-1]:
+        if not isinstance(node.get(key), dict):
+            node[key] = {}
+        node = node[key]
+    node[keys[-1]] = value
+
+
+def build_config(args: argparse.Namespace) -> Any:
+    """The config of a ``train`` call: CONFIG (or the built-in one) with the flags applied.
+
+    :param args: parsed arguments.
+    :return: the validated :class:`~sb3_qmix.experiments.config.ExperimentConfig`.
+    :raises ConfigError: on a bad file, key or value.
+    """
+    from sb3_qmix.experiments.config import ConfigError, config_from_dict, load_config, parse_value
+
+    base = load_config(args.config)
+    data = base.to_dict()
+    if args.env is not None and args.env != data["env"]:
+        data["env"], data["env_kwargs"] = args.env, {}  # the old env's kwargs do not apply
+    if args.n_agents is not None and data["env"].startswith("simple_spread"):
+        data["env_kwargs"]["N"] = args.n_agents
+    for flag, key in (("policy", "policy"), ("total_timesteps", "total_timesteps"), ("seed", "seed")):
+        if getattr(args, flag) is not None:
+            data[key] = getattr(args, flag)
+    if args.eval_episodes is not None:
+        data["eval"]["final_episodes"] = args.eval_episodes
+    if args.eval_freq is not None:
+        data["eval"]["freq"] = args.eval_freq
+    for item in args.overrides:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. algorithm.learning_rate=5e-4.")
+        _set(data, key, parse_value(value))
+    label = str(args.config) if args.config else "built-in config"
+    config = config_from_dict(data, f"{label} (with command-line options)")
+    config.source = base.source
+    return config
 
 
 def run(args: argparse.Namespace) -> int:
     """Run the training job.
 
     :param args: parsed arguments.
-    :return: exit code.
+    :return: exit code (2: bad config).
     """
-    import torch as th
-    from stable_baselines3.common.evaluation import evaluate_policy
+    from sb3_qmix.experiments.config import ConfigError
 
-    from sb3_qmix.envs import make_ma_vec_env
+    try:
+        config = build_config(args)
+    except ConfigError as exc:
+        print(f"sb3-qmix train: error: {exc}", file=sys.stderr)
+        return 2
+
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
+    from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return
     from sb3_qmix.planners import RandomPlanner
-    from sb3_qmix.qmix import QMIX
 
     th.set_num_threads(args.threads)
-    env_kwargs = dict(N=args.n_agents) if args.env == "simple_spread_v3" else None
     os.makedirs(args.log_dir, exist_ok=True)
     try:  # TensorBoard logs only where it is installed (the `dev` extra brings it)
         import tensorboard  # noqa: F401
@@ -56,27 +117,54 @@ def run(args: argparse.Namespace) -> int:
         tensorboard_log: str | None = args.log_dir
     except ImportError:
         tensorboard_log = None
-    model = QMIX(args.policy, args.env, env_kwargs=env_kwargs, seed=args.seed, verbose=1, tensorboard_log=tensorboard_log)
-    print(f"Training QMIX {args.policy} on {args.env} for {args.total_timesteps} steps ({model.n_envs} envs)")
+    try:
+        expert = make_expert_callback(config, verbose=1)
+    except ConfigError as exc:
+        print(f"sb3-qmix train: error: {exc}", file=sys.stderr)
+        return 2
+    model = make_model(config, tensorboard_log=tensorboard_log, verbose=1)
+    callbacks: list[BaseCallback] = [expert] if expert is not None else []
+    curve_path = os.path.join(args.log_dir, "eval.csv")
+    curve = None
+    if config.eval.freq > 0:
+        if os.path.exists(curve_path):
+            os.remove(curve_path)  # a new run: not the curve of an earlier one
+        curve = EvalCurveCallback(
+            make_eval_env(config), config.eval.freq, config.eval.episodes, csv_path=curve_path,
+            eval_seed=config.eval.seed, expert_callback=expert, deterministic=config.eval.deterministic,
+        )  # fmt: skip
+        callbacks.append(curve)
+    expert_text = f" with the {config.expert.planner} expert" if config.expert is not None else ""
+    print(
+        f"Training QMIX {config.policy} on {config.env} for {config.total_timesteps} steps ({model.n_envs} envs){expert_text}"
+    )
     start = time.perf_counter()
-    model.learn(args.total_timesteps, progress_bar=args.progress, log_interval=100)
+    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=100)
     seconds = time.perf_counter() - start
+    curve_seconds = seconds - curve.train_time if curve is not None else 0.0
+    seconds -= curve_seconds  # training throughput, without the evaluation curve's episodes
     path = os.path.join(args.log_dir, "model.zip")
     model.save(path)
 
     # Evaluate on the env itself (PettingZoo, not the vectorized port), the same seeds for every policy.
-    def score(policy) -> tuple[float, float]:  # noqa: ANN001
-        eval_env = make_ma_vec_env(args.env, n_envs=1, seed=10_000, env_kwargs=env_kwargs)
-        return evaluate_policy(policy, eval_env, n_eval_episodes=args.eval_episodes, deterministic=True)
+    episodes = config.eval.final_episodes
 
-    rows = [("QMIX", *score(model)), ("uniform random", *score(RandomPlanner(args.seed)))]
-    if args.env == "simple_spread_v3":
+    def score(policy: Any) -> tuple[float, float]:
+        return mean_return(policy, make_eval_env(config), episodes)
+
+    rows = [("QMIX", *score(model)), ("uniform random", *score(RandomPlanner(config.seed)))]
+    if config.env == "simple_spread_v3":
         from sb3_qmix.planners import HungarianPlanner
 
         rows.append(("Hungarian scripted (velocity lead)", *score(HungarianPlanner(velocity_lead=True))))
-    print(f"\nTrained {args.total_timesteps} steps in {seconds:.0f} s ({args.total_timesteps / seconds:.0f} steps/s)")
-    print(f"Final evaluation, team return over {args.eval_episodes} episodes:")
+    steps = config.total_timesteps
+    print(f"\nTrained {steps} steps in {seconds:.0f} s ({steps / seconds:.0f} steps/s)")
+    if expert is not None:
+        print(f"Expert queries: {expert.n_queries} of {expert.n_steps} env steps (rate {expert.query_rate:.3f})")
+    print(f"Final evaluation, team return over {episodes} episodes:")
     for name, mean, std in rows:
         print(f"  {name:<36} {mean:8.1f} ± {std:.1f}")
     print(f"Model saved to {path}")
+    if curve is not None:
+        print(f"Evaluation curve in {curve_path} ({len(curve.rows)} points, {curve_seconds:.0f} s of evaluation)")
     return 0

@@ -1,0 +1,11 @@
+# Experiment 2: QMIX with an attention layer replacing the RNN (AttnPolicy: self-attention over
+# the entities of each agent's observation). The base of the expert experiments 3-5.
+description: QMIX, attention agent (AttnPolicy), simple_spread N=3
+env: simple_spread_v3
+env_kwargs: {N: 3}
+policy: AttnPolicy
+policy_kwargs: {embed_dim: 32, n_heads: 4, n_layers: 1}
+total_timesteps: 100_000
+algorithm: {}
+eval: {freq: 5_000, episodes: 20, final_episodes: 100, seed: 10_000}
+checkpoint: {freq: 20_000, replay_buffer: true}

@@ -1,0 +1,78 @@
+"""``sb3-qmix benchmark``: run a suite of experiments over seeds, in parallel, resumably."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
+    """Register ``benchmark``.
+
+    :param subparsers: the CLI's subparsers.
+    :return: the parser.
+    """
+    parser = subparsers.add_parser(
+        "benchmark",
+        help="run every experiment of a suite YAML over seeds (parallel workers, resumable)",
+        description="Run each (experiment, seed) of SUITE.yaml into RUNS_DIR/<experiment>/seed_<n>/ (config.yaml, "
+        "eval.csv, TensorBoard events, checkpoints, model.zip, result.json). Run it again to resume: runs with "
+        "result.json are skipped, unfinished ones restart from their last checkpoint. Then: sb3-qmix plot RUNS_DIR.",
+    )
+    parser.add_argument("suite", metavar="SUITE.yaml", help="suite file (see examples/configs/paper_suite.yaml)")
+    parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the suite's 'seeds')")
+    parser.add_argument("--workers", type=int, default=1, help="runs in parallel, one process each (1: in this process)")
+    parser.add_argument("--runs-dir", default=None, help="where runs go (default: runs/<suite name>)")
+    parser.add_argument("--experiments", nargs="+", default=None, metavar="NAME", help="only these experiments")
+    parser.add_argument("--total-timesteps", type=int, default=None, help="replace every config's budget")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, train nothing")
+    parser.add_argument("-v", "--verbose", action="store_true", help="print each evaluation and checkpoint")
+    parser.set_defaults(func=run)
+    return parser
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the suite.
+
+    :param args: parsed arguments.
+    :return: exit code: 0 all runs finished, 1 some failed, 2 bad input.
+    """
+    from sb3_qmix.experiments.config import ConfigError, load_suite
+
+    if args.workers < 1 or (args.seeds is not None and args.seeds < 1):
+        print("sb3-qmix benchmark: error: --workers and --seeds must be >= 1", file=sys.stderr)
+        return 2
+    try:
+        suite = load_suite(args.suite, seeds=args.seeds)
+    except ConfigError as exc:
+        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
+        return 2
+    runs_dir = Path(args.runs_dir) if args.runs_dir else Path("runs") / Path(args.suite).stem
+    from sb3_qmix.experiments.runner import plan_jobs, run_status, run_suite
+
+    try:
+        if args.dry_run:
+            for job in plan_jobs(suite, runs_dir, args.experiments, args.total_timesteps):
+                print(f"{job.experiment} seed {job.seed}: {run_status(job.run_dir)} ({job.run_dir})")
+            return 0
+        outcome = run_suite(
+            suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
+            threads=args.threads, verbose=int(args.verbose),
+        )  # fmt: skip
+    except ConfigError as exc:
+        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
+        return 2
+    counts = {status: sum(r.status == status for r in outcome.runs) for status in ("done", "skipped", "failed")}
+    print(
+        f"\n{len(outcome.runs)} runs in {outcome.wall_time:.0f} s: {counts['done']} trained, "
+        f"{counts['skipped']} already finished, {counts['failed']} failed"
+    )
+    for failed in outcome.failed:
+        print(f"  FAILED {failed.experiment} seed {failed.seed}: {failed.error} (see its error.txt)")
+    if outcome.failed:
+        print("Run the same command again to resume the unfinished runs.")
+        return 1
+    print(f"Results: sb3-qmix plot {runs_dir}")
+    return 0

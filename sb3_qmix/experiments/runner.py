@@ -1,0 +1,455 @@
+"""The benchmark runner: every (experiment, seed) of a suite, in parallel worker processes, resumable.
+
+Layout of a runs folder::
+
+    RUNS_DIR/<experiment>/references.json    random and scripted returns of the env (once per env config)
+    RUNS_DIR/<experiment>/seed_<n>/config.yaml   the run's config (seed set)
+                                   eval.csv      the evaluation curve (see sb3_qmix.experiments.evaluation)
+                                   QMIX_1/       TensorBoard events (when tensorboard is installed)
+                                   checkpoints/step_<steps>/   the latest checkpoint (deleted when the run ends)
+                                   model.zip     the trained model
+                                   result.json   the summary, written last: a run with it is finished
+                                   error.txt     the traceback of a run that failed
+
+Resuming: ``run_suite`` skips runs that have ``result.json``; a run without it restarts from its
+latest checkpoint (``QMIX.load`` + ``load_replay_buffer`` + ``learn(remaining,
+reset_num_timesteps=False)``), or from scratch when it has none. What a restart keeps: the
+model and its optimizers, the replay buffer, ``num_timesteps`` (so epsilon and the other
+schedules go on), the expert's counters (queries, expert steps, plans, failures: the query rate
+goes on), wall and training time, the evaluation curve up to the checkpoint, the TensorBoard run.
+What restarts: the training envs (reset, seeded with ``seed + num_timesteps``), the adaptive
+threshold of the expert (re-initialised from the first uncertainties after the restart, as at the
+end of warm-up), and the random generators' streams, so a resumed run is not bit-identical to
+an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import datetime
+import json
+import multiprocessing
+import os
+import shutil
+import time
+import traceback
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from sb3_qmix.experiments.config import ConfigError, ExperimentConfig, Suite, read_yaml, save_config
+
+RESULT_FILE = "result.json"
+REFERENCES_FILE = "references.json"
+
+
+@dataclass
+class RunJob:
+    """One run: an experiment's config with its seed, and its folder.
+
+    :param experiment: experiment name.
+    :param seed: the run's seed (already set in ``config``).
+    :param config: the run's config.
+    :param run_dir: the run's folder.
+    :param threads: torch threads in the worker.
+    :param verbose: 1 prints evaluations and checkpoints.
+    """
+
+    experiment: str
+    seed: int
+    config: ExperimentConfig
+    run_dir: str
+    threads: int = 1
+    verbose: int = 0
+
+
+@dataclass
+class RunOutcome:
+    """What happened to a run in :func:`run_suite`.
+
+    :param experiment: experiment name.
+    :param seed: seed.
+    :param status: ``"skipped"`` (finished before), ``"done"`` (finished now) or ``"failed"``.
+    :param result: the contents of ``result.json`` (finished runs).
+    :param error: the error message (failed runs).
+    """
+
+    experiment: str
+    seed: int
+    status: str
+    result: dict[str, Any] | None = None
+    error: str | None = None
+
+
+@dataclass
+class SuiteOutcome:
+    """:param runs: one outcome per run, in suite order.  :param wall_time: seconds the suite took."""
+
+    runs: list[RunOutcome] = field(default_factory=list)
+    wall_time: float = 0.0
+
+    @property
+    def failed(self) -> list[RunOutcome]:
+        """The runs that failed."""
+        return [r for r in self.runs if r.status == "failed"]
+
+
+def run_dir_of(runs_dir: str | os.PathLike[str], experiment: str, seed: int) -> Path:
+    """:return: the folder of one run: ``runs_dir/<experiment>/seed_<seed>``."""
+    return Path(runs_dir) / experiment / f"seed_{seed}"
+
+
+def run_status(run_dir: str | os.PathLike[str]) -> str:
+    """:return: ``"done"``, ``"resume from step N"`` or ``"new"``."""
+    from sb3_qmix.experiments.checkpoints import latest_checkpoint
+
+    run_dir = Path(run_dir)
+    if (run_dir / RESULT_FILE).is_file():
+        return "done"
+    checkpoint = latest_checkpoint(run_dir / "checkpoints")
+    return f"resume from step {checkpoint.num_timesteps}" if checkpoint is not None else "new"
+
+
+def _write_json(data: Any, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=2))
+    os.replace(tmp, path)
+
+
+def _tensorboard_available() -> bool:
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+# ---------------------------------------------------------------------------------------------
+# one run (in a worker process, or in this one with workers=1)
+# ---------------------------------------------------------------------------------------------
+
+
+def _init_worker(threads: int) -> None:
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+        os.environ[var] = str(threads)
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _end_open_episodes(buffer: Any) -> None:
+    """Stop the loaded buffer's half-written episodes (a checkpoint taken off an episode boundary).
+
+    The envs are reset on resume, so their next steps must open new episode slots. The buffer
+    has no public method for it; its per-env slot pointer (-1: none) is what ``add`` reads.
+    """
+    slots = getattr(buffer, "_slot", None)
+    if slots is not None:
+        slots[:] = -1
+
+
+def train_run(job: RunJob) -> RunOutcome:
+    """Train one run to its end (resuming from its latest checkpoint) and write ``result.json``.
+
+    Errors are caught: the traceback goes to ``error.txt`` in the run folder and the outcome is
+    ``"failed"`` (``KeyboardInterrupt`` is not caught: it stops the suite).
+
+    :param job: the run.
+    :return: its outcome.
+    """
+    run_dir = Path(job.run_dir)
+    try:
+        result = _train(job)
+    except Exception as exc:  # noqa: BLE001 (one failed run must not stop the others)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "error.txt").write_text(traceback.format_exc())
+        return RunOutcome(job.experiment, job.seed, "failed", error=f"{type(exc).__name__}: {exc}")
+    return RunOutcome(job.experiment, job.seed, "done", result=result)
+
+
+def _train(job: RunJob) -> dict[str, Any]:
+    import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+
+    from sb3_qmix import __version__
+    from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model, make_train_env
+    from sb3_qmix.experiments.checkpoints import RunCheckpointCallback, latest_checkpoint
+    from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return
+    from sb3_qmix.qmix import QMIX
+
+    th.set_num_threads(job.threads)
+    config = job.config
+    run_dir = Path(job.run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "error.txt").unlink(missing_ok=True)
+    checkpoint_dir = run_dir / "checkpoints"
+    checkpoint = latest_checkpoint(checkpoint_dir)
+    config_file = run_dir / "config.yaml"
+    if checkpoint is not None and config_file.is_file() and read_yaml(config_file) != read_yaml_roundtrip(config):
+        raise ConfigError(
+            f"{config_file}: the run's checkpoint was made with another config than {config.source} gives now. Fix: "
+            f"restore the config, or delete {run_dir} to start this run again with the new one."
+        )
+    save_config(config, config_file)
+
+    record_path = config.expert.callback_kwargs.get("record_path") if config.expert is not None else None
+    if record_path is not None and not os.path.isabs(record_path):
+        assert config.expert is not None
+        config.expert.callback_kwargs["record_path"] = str(run_dir / record_path)  # one file per run, in its folder
+
+    tensorboard_log = str(run_dir) if _tensorboard_available() else None
+    expert = make_expert_callback(config, verbose=job.verbose)
+    state: dict[str, Any] = {}
+    if checkpoint is None:
+        # From scratch: whatever an earlier attempt left (curve rows, TensorBoard run) goes.
+        (run_dir / "eval.csv").unlink(missing_ok=True)
+        for old in run_dir.glob("QMIX_*"):
+            shutil.rmtree(old, ignore_errors=True)
+        model = make_model(config, tensorboard_log=tensorboard_log)
+    else:
+        state = checkpoint.state
+        env = make_train_env(config, seed=config.seed + checkpoint.num_timesteps)
+        model = QMIX.load(checkpoint.model_path, env=env, tensorboard_log=tensorboard_log)
+        model.num_timesteps = checkpoint.num_timesteps  # the step after the boundary was not stored: take it again
+        if checkpoint.buffer_path is not None:
+            model.load_replay_buffer(checkpoint.buffer_path)
+            model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
+            if not state.get("episode_boundary", True):
+                _end_open_episodes(model.replay_buffer)
+        if expert is not None:
+            for key, value in state.get("expert", {}).items():
+                setattr(expert, key, value)
+        print(f"{job.experiment} seed {job.seed}: resuming from step {checkpoint.num_timesteps}", flush=True)
+    resumed_from = [*state.get("resumed_from", []), *([checkpoint.num_timesteps] if checkpoint else [])]
+
+    evaluator = EvalCurveCallback(
+        make_eval_env(config),
+        config.eval.freq,
+        config.eval.episodes,
+        csv_path=run_dir / "eval.csv",
+        eval_seed=config.eval.seed,
+        expert_callback=expert,
+        deterministic=config.eval.deterministic,
+        wall_time_offset=float(state.get("wall_time", 0.0)),
+        train_time_offset=float(state.get("train_time", 0.0)),
+        verbose=job.verbose,
+    )
+
+    def run_state() -> dict[str, Any]:
+        counters = ("n_steps", "n_queries", "n_expert_steps", "n_plans", "n_failures")
+        return {
+            "wall_time": evaluator.wall_time,
+            "train_time": evaluator.train_time,
+            "expert": {key: int(getattr(expert, key)) for key in counters} if expert is not None else {},
+            "resumed_from": resumed_from,
+        }
+
+    checkpointer = RunCheckpointCallback(
+        checkpoint_dir, config.checkpoint.freq, config.checkpoint.replay_buffer, state_fn=run_state, verbose=job.verbose
+    )
+    callbacks: list[BaseCallback] = [cb for cb in (expert, evaluator, checkpointer) if cb is not None]
+    # 0 steps left (a checkpoint at the very end): learn(0) still adds the curve's final point if missing.
+    remaining = max(config.total_timesteps - model.num_timesteps, 0)
+    model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=checkpoint is None, tb_log_name="QMIX")
+
+    final_env = make_eval_env(config)
+    final_mean, final_std = mean_return(model, final_env, config.eval.final_episodes, config.eval.deterministic)
+    final_env.close()
+    model.save(run_dir / "model.zip")
+    final_state = run_state()
+    result = {
+        "experiment": job.experiment,
+        "seed": job.seed,
+        "env": config.env_key(),
+        "total_timesteps": config.total_timesteps,
+        "num_timesteps": int(model.num_timesteps),
+        "final_return": float(final_mean),
+        "final_std": float(final_std),
+        "final_episodes": config.eval.final_episodes,
+        "last_eval_return": evaluator.rows[-1]["mean_return"] if evaluator.rows else None,
+        "wall_time": final_state["wall_time"],
+        "train_time": final_state["train_time"],
+        "query_rate": float(expert.query_rate) if expert is not None else None,
+        **{key: value for key, value in final_state["expert"].items()},
+        "resumed_from": resumed_from,
+        "sb3_qmix": __version__,
+        "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    _write_json(result, run_dir / RESULT_FILE)  # the done marker: written last
+    shutil.rmtree(checkpoint_dir, ignore_errors=True)
+    return result
+
+
+def read_yaml_roundtrip(config: ExperimentConfig) -> Any:
+    """:return: ``config`` as :func:`~sb3_qmix.experiments.config.read_yaml` reads it back after saving."""
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "config.yaml"
+        save_config(config, path)
+        return read_yaml(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# reference returns (random and scripted policies), once per env config
+# ---------------------------------------------------------------------------------------------
+
+
+def ensure_references(config: ExperimentConfig, experiment_dir: Path, cache: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """Measure (or reuse) the random and scripted returns of the experiment's env into ``references.json``.
+
+    :param config: the experiment's config.
+    :param experiment_dir: ``RUNS_DIR/<experiment>``.
+    :param cache: references measured so far, by env key (shared by experiments with the same env).
+    :return: ``{"env": env_key, "random": R, "scripted": S or None}``.
+    """
+    from sb3_qmix.experiments.evaluation import reference_returns
+
+    key = config.env_key()
+    cache_key = json.dumps(key, sort_keys=True)
+    path = experiment_dir / REFERENCES_FILE
+    if path.is_file():
+        stored = json.loads(path.read_text())
+        if stored.get("env") == key:
+            cache.setdefault(cache_key, stored)
+            return stored
+    if cache_key not in cache:
+        refs = reference_returns(config.env, config.env_kwargs, config.eval.episodes, config.eval.seed)
+        cache[cache_key] = {"env": key, **refs}
+    experiment_dir.mkdir(parents=True, exist_ok=True)
+    _write_json(cache[cache_key], path)
+    return cache[cache_key]
+
+
+# ---------------------------------------------------------------------------------------------
+# the suite
+# ---------------------------------------------------------------------------------------------
+
+
+def plan_jobs(
+    suite: Suite,
+    runs_dir: str | os.PathLike[str],
+    experiments: Iterable[str] | None = None,
+    total_timesteps: int | None = None,
+    threads: int = 1,
+    verbose: int = 0,
+) -> list[RunJob]:
+    """Every (experiment, seed) run of a suite, in order.
+
+    :param suite: the suite.
+    :param runs_dir: the runs folder.
+    :param experiments: only these experiments (default: all).
+    :param total_timesteps: a budget that replaces every config's ``total_timesteps``.
+    :param threads: torch threads per worker.
+    :param verbose: verbosity of each run.
+    :return: the jobs.
+    :raises ConfigError: for an experiment name the suite does not have.
+    """
+    import copy
+
+    names = list(suite.experiments)
+    if experiments is not None:
+        experiments = list(experiments)
+        unknown = [n for n in experiments if n not in suite.experiments]
+        if unknown:
+            raise ConfigError(f"{suite.source}: no experiment named {', '.join(unknown)}. Experiments: {', '.join(names)}.")
+        names = [n for n in names if n in experiments]
+    jobs = []
+    for name in names:
+        for seed in suite.seeds:
+            config = copy.deepcopy(suite.experiments[name])
+            config.seed = seed
+            if total_timesteps is not None:
+                config.total_timesteps = int(total_timesteps)
+            jobs.append(RunJob(name, seed, config, str(run_dir_of(runs_dir, name, seed)), threads, verbose))
+    return jobs
+
+
+def run_suite(
+    suite: Suite,
+    runs_dir: str | os.PathLike[str],
+    workers: int = 1,
+    experiments: Iterable[str] | None = None,
+    total_timesteps: int | None = None,
+    threads: int = 1,
+    verbose: int = 0,
+) -> SuiteOutcome:
+    """Run a suite: skip finished runs, resume unfinished ones, train the rest.
+
+    With ``workers > 1`` runs go to that many spawned processes (``torch.set_num_threads(threads)``
+    in each); with ``workers=1`` they run one after another in this process. The random and
+    scripted reference returns of each env config are measured here meanwhile.
+
+    :param suite: the suite (:func:`~sb3_qmix.experiments.config.load_suite`).
+    :param runs_dir: the runs folder.
+    :param workers: parallel worker processes.
+    :param experiments: only these experiments (default: all).
+    :param total_timesteps: a budget that replaces every config's (finished runs are not redone).
+    :param threads: torch threads per worker.
+    :param verbose: 1 prints each run's evaluations and checkpoints.
+    :return: what happened to each run.
+    """
+    from sb3_qmix.experiments.build import check_expert_files
+
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}.")
+    start = time.perf_counter()
+    runs_dir = Path(runs_dir)
+    jobs = plan_jobs(suite, runs_dir, experiments, total_timesteps, threads, verbose)
+    outcome = SuiteOutcome()
+    todo: list[RunJob] = []
+    for job in jobs:
+        status = run_status(job.run_dir)
+        print(f"{job.experiment} seed {job.seed}: {status}", flush=True)
+        if status == "done":
+            result = json.loads((Path(job.run_dir) / RESULT_FILE).read_text())
+            outcome.runs.append(RunOutcome(job.experiment, job.seed, "skipped", result=result))
+        else:
+            todo.append(job)
+    for name in dict.fromkeys(job.experiment for job in todo):
+        try:
+            check_expert_files(suite.experiments[name])  # fail before training anything
+        except ConfigError as exc:
+            others = [n for n in suite.experiments if n != name]
+            raise ConfigError(f"{exc} Or leave {name!r} out: --experiments {' '.join(others)}") from None
+    cache: dict[str, dict[str, Any]] = {}
+    names = list(dict.fromkeys(job.experiment for job in jobs))
+
+    def references() -> None:
+        for name in names:
+            ensure_references(suite.experiments[name], runs_dir / name, cache)
+
+    def report(result: RunOutcome) -> None:
+        outcome.runs.append(result)
+        if result.status == "done" and result.result is not None:
+            r = result.result
+            print(
+                f"{result.experiment} seed {result.seed}: done, final return {r['final_return']:.2f} ({r['wall_time']:.0f} s)",
+                flush=True,
+            )
+        else:
+            print(f"{result.experiment} seed {result.seed}: FAILED: {result.error}", flush=True)
+
+    if workers == 1 or len(todo) <= 1:
+        _init_worker(threads)
+        references()
+        for job in todo:
+            report(train_run(job))
+    else:
+        context = multiprocessing.get_context("spawn")
+        with concurrent.futures.ProcessPoolExecutor(
+            min(workers, len(todo)), mp_context=context, initializer=_init_worker, initargs=(threads,)
+        ) as pool:
+            futures = {pool.submit(train_run, job): job for job in todo}
+            references()  # here, while the workers train
+            for future in concurrent.futures.as_completed(futures):
+                job = futures[future]
+                try:
+                    report(future.result())
+                except Exception as exc:  # noqa: BLE001 (a worker killed from outside: BrokenProcessPool)
+                    report(RunOutcome(job.experiment, job.seed, "failed", error=f"{type(exc).__name__}: {exc}"))
+    order = {(job.experiment, job.seed): i for i, job in enumerate(jobs)}
+    outcome.runs.sort(key=lambda r: order[(r.experiment, r.seed)])
+    outcome.wall_time = time.perf_counter() - start
+    return outcome

@@ -1,0 +1,123 @@
+"""The ``sb3-qmix`` command line: ``--help`` of every subcommand, exit codes on bad input, ``eval`` and its GIF."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from sb3_qmix.cli import main
+
+SUBCOMMANDS = {
+    "train": ["CONFIG.yaml", "--total-timesteps", "--seed", "--log-dir", "--progress", "--set"],
+    "eval": ["MODEL.zip", "--env", "--episodes", "--render", "--expert", "--threshold"],
+    "benchmark": ["SUITE.yaml", "--seeds", "--workers", "--runs-dir", "--experiments"],
+    "plot": ["RUNS_DIR", "--out", "--random", "--scripted"],
+    "collect": ["--output", "--planner"],
+    "finetune": ["dataset", "--output-dir"],
+}
+
+
+@pytest.mark.parametrize("command", sorted(SUBCOMMANDS))
+def test_subcommand_help(command, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([command, "--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for option in SUBCOMMANDS[command]:
+        assert option in out, f"{command} --help does not mention {option}"
+
+
+def test_top_level_help_and_no_command(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in SUBCOMMANDS)
+    assert main([]) == 2  # no subcommand: usage on stderr
+    assert "usage: sb3-qmix" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["nope"])
+    assert exc.value.code == 2
+
+
+def test_python_dash_m_entry_point():
+    result = subprocess.run([sys.executable, "-m", "sb3_qmix", "plot", "--help"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and "RUNS_DIR" in result.stdout
+
+
+def test_train_bad_config_exit_code(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("algorithm: {learning_rat: 1e-3}\n")
+    assert main(["train", str(bad), "--log-dir", str(tmp_path / "log")]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "'algorithm.learning_rat'" in err and "Did you mean 'learning_rate'" in err
+    assert main(["train", str(tmp_path / "missing.yaml")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["train", "--set", "algorithm.gama=0.9"]) == 2
+    assert "Did you mean 'gamma'" in capsys.readouterr().err
+    assert main(["train", "--set", "novalue"]) == 2
+    assert not (tmp_path / "log").exists()  # nothing was trained
+
+
+@pytest.fixture(scope="module")
+def ensemble_model(tmp_path_factory):
+    """A tiny QMIX with a mixer ensemble (so it has an uncertainty), trained for a few hundred steps."""
+    from sb3_qmix import QMIX
+
+    path = tmp_path_factory.mktemp("model") / "model.zip"
+    model = QMIX("MlpPolicy", "simple_spread_v3", learning_starts=100, buffer_size=2000, ensemble_size=2,
+                 policy_kwargs=dict(hidden_dim=8), seed=0)  # fmt: skip
+    model.learn(400)
+    model.save(path)
+    return path
+
+
+def test_eval_prints_returns_and_renders_gif_marking_expert_steps(ensemble_model, tmp_path, capsys):
+    from PIL import Image
+
+    from sb3_qmix import QMIX
+    from sb3_qmix.envs import make_ma_vec_env
+
+    # A threshold between the smallest and largest uncertainty of the episode: some steps go to the expert.
+    model = QMIX.load(ensemble_model)
+    env = make_ma_vec_env("simple_spread_v3", n_envs=1, seed=10_000, env_kwargs=dict(N=3))
+    obs, values = env.reset(), []
+    for _ in range(25):
+        values.append(float(model.predict_uncertainty(obs)[0]))
+        obs, *_ = env.step(model.predict(obs, deterministic=True)[0])
+    threshold = float(np.median(values))
+
+    gif = tmp_path / "episode.gif"
+    code = main(["eval", str(ensemble_model), "--episodes", "2", "--render", str(gif), "--expert", "hungarian",
+                 "--threshold", str(threshold)])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "QMIX: team return" in out and "over 2 episodes of simple_spread_v3" in out
+    assert "QMIX + hungarian expert above uncertainty" in out and "expert acted at" in out
+    line = next(line for line in out.splitlines() if line.startswith("wrote "))
+    assert "26 frames" in line  # 25 steps and the last state
+    marked = [int(s) for s in line.split("expert steps [")[1].split("]")[0].split(", ")]
+    assert 0 < len(marked) < 25
+
+    image = Image.open(gif)
+    assert image.n_frames == 26
+    red = (220, 30, 30)
+    for index in range(25):
+        image.seek(index)
+        corner = image.convert("RGB").getpixel((image.width - 2, image.height - 2))  # the border, if drawn
+        assert (corner == red) == (index in marked), f"frame {index}: border {corner}, expert steps {marked}"
+
+
+def test_eval_bad_input_exit_codes(ensemble_model, tmp_path, capsys):
+    assert main(["eval", str(tmp_path / "missing.zip")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    assert main(["eval", str(ensemble_model), "--expert", "astar"]) == 2
+    assert "--expert needs --threshold" in capsys.readouterr().err
+    assert main(["eval", str(ensemble_model), "--n-agents", "5"]) == 2
+    assert "do not match the model's" in capsys.readouterr().err
+    (tmp_path / "junk.zip").write_bytes(b"not a zip")
+    assert main(["eval", str(tmp_path / "junk.zip")]) == 2
+    assert "cannot load a QMIX model" in capsys.readouterr().err

@@ -1,0 +1,204 @@
+"""The benchmark runner: run folders, resuming an interrupted suite, parallel workers, a killed run."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_qmix.cli import main
+from sb3_qmix.experiments import checkpoints
+from sb3_qmix.experiments.checkpoints import latest_checkpoint
+from sb3_qmix.experiments.config import load_suite
+from sb3_qmix.experiments.evaluation import read_curve
+from sb3_qmix.experiments.runner import run_suite
+
+# 8 VecSimpleSpread worlds x 25-step episodes: 200 env steps per episode boundary.
+TINY = """
+env: simple_spread_v3
+policy: MlpPolicy
+policy_kwargs: {{hidden_dim: 8}}
+total_timesteps: {steps}
+algorithm: {{learning_starts: 100, buffer_size: 2000, ensemble_size: 2}}
+expert: {{planner: hungarian, target_query_rate: 0.2}}
+eval: {{freq: 200, episodes: 2, final_episodes: 2}}
+checkpoint: {{freq: {checkpoint}}}
+"""
+
+
+def make_suite(tmp_path: Path, steps: int = 600, checkpoint: int = 200, seeds: int = 2) -> Path:
+    (tmp_path / "tiny.yaml").write_text(TINY.format(steps=steps, checkpoint=checkpoint))
+    suite = tmp_path / "suite.yaml"
+    suite.write_text(
+        f"seeds: {seeds}\nexperiments:\n  - config: tiny.yaml\n  - name: no_expert\n    config: tiny.yaml\n"
+        "    overrides: {expert: null, algorithm: {ensemble_size: 1}}\n"
+    )
+    return suite
+
+
+def snapshot(run_dir: Path) -> tuple[int, str, str]:
+    """Modification time of result.json and the contents of both files: they change if a run is redone."""
+    result = run_dir / "result.json"
+    return result.stat().st_mtime_ns, result.read_text(), (run_dir / "eval.csv").read_text()
+
+
+def test_interrupted_suite_resumes_without_redoing_finished_runs(tmp_path, monkeypatch, capsys):
+    suite_path = make_suite(tmp_path)
+    runs = tmp_path / "runs"
+    real_save = checkpoints.RunCheckpointCallback.save
+
+    def interrupt_tiny_seed_1(self, *args, **kwargs):  # the suite is stopped right after tiny/seed_1's first checkpoint
+        checkpoint = real_save(self, *args, **kwargs)
+        if self.directory == runs / "tiny" / "seed_1" / "checkpoints":
+            raise KeyboardInterrupt
+        return checkpoint
+
+    monkeypatch.setattr(checkpoints.RunCheckpointCallback, "save", interrupt_tiny_seed_1)
+    with pytest.raises(KeyboardInterrupt):
+        run_suite(load_suite(suite_path), runs, workers=1)
+    monkeypatch.setattr(checkpoints.RunCheckpointCallback, "save", real_save)
+
+    done = runs / "tiny" / "seed_0"
+    interrupted = runs / "tiny" / "seed_1"
+    assert (done / "result.json").is_file() and not (done / "checkpoints").exists()
+    assert not (interrupted / "result.json").exists() and not (runs / "no_expert" / "seed_0").exists()
+    checkpoint = latest_checkpoint(interrupted / "checkpoints")
+    assert checkpoint is not None and checkpoint.num_timesteps == 200  # taken at the first episode boundary
+    assert checkpoint.state["episode_boundary"] and checkpoint.state["expert"]["n_steps"] == 200
+    curve_before = (interrupted / "eval.csv").read_text()
+    assert [row["timesteps"] for row in read_curve(interrupted / "eval.csv")] == [0, 200]
+    before = snapshot(done)
+
+    # Every stored episode of the checkpoint's buffer is complete: no half episode to splice onto.
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    buffer = load_from_pkl(checkpoint.buffer_path)
+    assert buffer.size() == 200 and not ((buffer.lengths > 0) & ~buffer.complete).any()
+
+    capsys.readouterr()
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0
+    out = capsys.readouterr().out
+    assert "tiny seed 0: done" in out and "tiny seed 1: resume from step 200" in out
+    assert "3 trained, 1 already finished, 0 failed" in out  # tiny/seed_1 resumed, no_expert x2 new
+
+    assert snapshot(done) == before  # the finished run was not redone
+    result = json.loads((interrupted / "result.json").read_text())
+    assert result["resumed_from"] == [200] and result["num_timesteps"] == 600
+    assert result["n_steps"] == 600  # the expert's counters went on from the checkpoint
+    rows = read_curve(interrupted / "eval.csv")
+    assert [row["timesteps"] for row in rows] == [0, 200, 400, 600]
+    assert (interrupted / "eval.csv").read_text().startswith(curve_before)  # rows up to the checkpoint kept as they were
+    assert np.all(np.diff([row["wall_time"] for row in rows]) > 0)  # times go on from the checkpoint's
+    assert not (interrupted / "checkpoints").exists()
+    assert (runs / "no_expert" / "seed_1" / "result.json").is_file()
+    refs = json.loads((runs / "tiny" / "references.json").read_text())
+    assert refs["scripted"] > refs["random"]  # the Hungarian policy beats uniform random
+
+    from sb3_qmix import QMIX
+
+    assert QMIX.load(interrupted / "model.zip").num_timesteps == 600
+    # Nothing left to do: a third call trains nothing.
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0
+    assert "0 trained, 4 already finished" in capsys.readouterr().out
+
+
+def test_failed_run_is_reported_and_the_others_finish(tmp_path, monkeypatch, capsys):
+    suite_path = make_suite(tmp_path, steps=400, seeds=1)
+    runs = tmp_path / "runs"
+    from sb3_qmix.experiments import build
+
+    real = build.make_model  # the runner imports it when a run starts
+
+    def broken(config, **kwargs):
+        if config.expert is not None:
+            raise RuntimeError("broken on purpose")
+        return real(config, **kwargs)
+
+    monkeypatch.setattr(build, "make_model", broken)
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 1
+    out = capsys.readouterr().out
+    assert "FAILED tiny seed 0: RuntimeError: broken on purpose" in out and "Run the same command again" in out
+    assert "broken on purpose" in (runs / "tiny" / "seed_0" / "error.txt").read_text()
+    assert (runs / "no_expert" / "seed_0" / "result.json").is_file()
+
+
+def test_parallel_workers(tmp_path, capsys):
+    suite_path = make_suite(tmp_path, steps=200, seeds=1)
+    runs = tmp_path / "runs"
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--workers", "2"]) == 0
+    for experiment in ("tiny", "no_expert"):
+        result = json.loads((runs / experiment / "seed_0" / "result.json").read_text())
+        assert result["num_timesteps"] == 200 and result["experiment"] == experiment
+        assert any((runs / experiment / "seed_0").glob("QMIX_1/events.out.tfevents.*"))  # TensorBoard
+    assert "2 trained" in capsys.readouterr().out
+
+
+def test_benchmark_bad_input_exit_codes(tmp_path, capsys):
+    assert main(["benchmark", str(tmp_path / "missing.yaml")]) == 2
+    assert "no such file" in capsys.readouterr().err
+    suite_path = make_suite(tmp_path)
+    assert main(["benchmark", str(suite_path), "--experiments", "nope", "--runs-dir", str(tmp_path / "r")]) == 2
+    assert "no experiment named nope" in capsys.readouterr().err
+    assert main(["benchmark", str(suite_path), "--workers", "0"]) == 2
+    assert main(["benchmark", str(suite_path), "--dry-run", "--runs-dir", str(tmp_path / "r")]) == 0
+    assert "tiny seed 1: new" in capsys.readouterr().out and not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow  # two interpreter starts and a kill: ~20 s
+def test_killed_benchmark_process_restarts_from_its_last_checkpoint(tmp_path):
+    suite_path = make_suite(tmp_path, steps=6000, checkpoint=400, seeds=1)
+    runs = tmp_path / "runs"
+    command = [
+        sys.executable,
+        "-m",
+        "sb3_qmix",
+        "benchmark",
+        str(suite_path),
+        "--runs-dir",
+        str(runs),
+        "--experiments",
+        "tiny",
+    ]
+    process = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 120
+    checkpoint = None
+    while time.time() < deadline and checkpoint is None:
+        time.sleep(0.2)
+        checkpoint = latest_checkpoint(runs / "tiny" / "seed_0" / "checkpoints")
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert checkpoint is not None, "no checkpoint within 120 s"
+    assert not (runs / "tiny" / "seed_0" / "result.json").exists(), "the run finished before it was killed"
+    killed_at = latest_checkpoint(runs / "tiny" / "seed_0" / "checkpoints").num_timesteps
+    subprocess.run(command, check=True, stdout=subprocess.DEVNULL, timeout=600)
+    result = json.loads((runs / "tiny" / "seed_0" / "result.json").read_text())
+    assert result["resumed_from"] == [killed_at] and result["num_timesteps"] == 6000
+    steps = [row["timesteps"] for row in read_curve(runs / "tiny" / "seed_0" / "eval.csv")]
+    assert steps == sorted(set(steps)) and steps[-1] == 6000
+
+
+def test_changed_config_of_a_checkpointed_run_is_an_error(tmp_path, monkeypatch, capsys):
+    suite_path = make_suite(tmp_path, seeds=1)
+    runs = tmp_path / "runs"
+    real_save = checkpoints.RunCheckpointCallback.save
+
+    def interrupt(self, *args, **kwargs):
+        real_save(self, *args, **kwargs)
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(checkpoints.RunCheckpointCallback, "save", interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        run_suite(load_suite(suite_path), runs, workers=1)
+    monkeypatch.setattr(checkpoints.RunCheckpointCallback, "save", real_save)
+    # A longer budget than the checkpointed run had: refused, not mixed into it.
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--total-timesteps", "800"]) == 1
+    assert "checkpoint was made with another config" in (runs / "tiny" / "seed_0" / "error.txt").read_text()
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0  # the same config resumes
+    assert json.loads((runs / "tiny" / "seed_0" / "result.json").read_text())["resumed_from"] == [200]

@@ -70,7 +70,7 @@ def test_shipped_configs_are_the_papers_experiments():
     assert agents == [3, 5, 8]
     single = load_config(CONFIGS / "ablation_astar_single.yaml").expert
     multi = load_config(CONFIGS / "ablation_astar_multi.yaml").expert
-    assert single.planner_kwargs["conflict_penalty"] == 0.0 and multi.planner_kwargs["conflict_penalty"] > 0
+    assert single.planner_kwargs["coordinated"] is False and multi.planner_kwargs["coordinated"] is True
 
 
 def test_missing_finetuned_adapter_fails_with_how_to_make_it(tmp_path, monkeypatch):

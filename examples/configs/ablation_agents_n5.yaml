@@ -1,5 +1,5 @@
-# Ablation (the paper's future work: "different number of agents"): experiment 3 on simple_spread
+# Ablation (the paper's future work: "different number of agents"): ablation_base.yaml (experiment 3, query rate 0.1) on simple_spread
 # with N=5 agents and landmarks.
-base: exp3_qmix_astar.yaml
-description: exp3 on simple_spread N=5
+base: ablation_base.yaml
+description: ablation_base on simple_spread N=5
 env_kwargs: {N: 5}

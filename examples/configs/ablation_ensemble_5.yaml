@@ -1,5 +1,5 @@
-# Ablation (the paper's future work: "tune the number of ensemble agents"): experiment 3 with a
+# Ablation (the paper's future work: "tune the number of ensemble agents"): ablation_base.yaml (experiment 3, query rate 0.1) with a
 # mixer ensemble of 5.
-base: exp3_qmix_astar.yaml
-description: exp3 with ensemble_size 5
+base: ablation_base.yaml
+description: ablation_base with ensemble_size 5
 algorithm: {ensemble_size: 5}

@@ -1,4 +1,4 @@
-# Ablation: experiment 3 with an adaptive threshold aiming at 0.2 of the env steps for the expert.
-base: exp3_qmix_astar.yaml
-description: exp3 with target_query_rate 0.2
+# Ablation: ablation_base.yaml (experiment 3) with an adaptive threshold aiming at 0.2 of the env steps for the expert.
+base: ablation_base.yaml
+description: ablation_base with target_query_rate 0.2
 expert: {target_query_rate: 0.2}

@@ -1,13 +1,16 @@
 # Experiment 1: QMIX with a recurrent agent network, the QMIX paper's GRU.
 #   sb3-qmix train examples/configs/exp1_qmix_gru.yaml --progress
 # Algorithm hyperparameters are QMIX's defaults (EPyMARL's QMIX with the changes measured in
-# benchmarks/spread.py); budgets here are modest, raise total_timesteps for the final runs.
+# benchmarks/spread.py) on the fast preset below; 300k env steps is the budget docs/results.md ran.
 description: QMIX, GRU agent (RnnPolicy), simple_spread N=3
 env: simple_spread_v3
 env_kwargs: {N: 3}
 policy: RnnPolicy
 policy_kwargs: {rnn_type: gru, hidden_dim: 64}
-total_timesteps: 100_000
-algorithm: {}
-eval: {freq: 5_000, episodes: 20, final_episodes: 100, seed: 10_000}
-checkpoint: {freq: 20_000, replay_buffer: true}
+# The fast preset on VecSimpleSpread (docs/results.md, benchmarks/train_speed.py): 64 worlds, one
+# 32-episode update per 8 collected episodes.
+n_envs: 64
+total_timesteps: 300_000
+algorithm: {train_freq: [25, step], gradient_steps: 8, learning_starts: 10_000}
+eval: {freq: 25_000, episodes: 20, final_episodes: 100, seed: 10_000}
+checkpoint: {freq: 100_000, replay_buffer: true}

@@ -5,7 +5,10 @@ env: simple_spread_v3
 env_kwargs: {N: 3}
 policy: AttnPolicy
 policy_kwargs: {embed_dim: 32, n_heads: 4, n_layers: 1}
-total_timesteps: 100_000
-algorithm: {}
-eval: {freq: 5_000, episodes: 20, final_episodes: 100, seed: 10_000}
-checkpoint: {freq: 20_000, replay_buffer: true}
+# The fast preset on VecSimpleSpread (docs/results.md, benchmarks/train_speed.py): 64 worlds, one
+# 32-episode update per 8 collected episodes.
+n_envs: 64
+total_timesteps: 300_000
+algorithm: {train_freq: [25, step], gradient_steps: 8, learning_starts: 10_000}
+eval: {freq: 25_000, episodes: 20, final_episodes: 100, seed: 10_000}
+checkpoint: {freq: 100_000, replay_buffer: true}

@@ -1,13 +1,15 @@
 # Experiment 3: QMIX + attention + an A* expert. A mixer ensemble of 5 measures the uncertainty;
-# where it is high (adaptive threshold: about 10% of the env steps), AStarPlanner chooses the
+# where it is high (adaptive threshold: about 0.3% of the env steps), AStarPlanner chooses the
 # joint action. AStarPlanner is multi-agent (Hungarian assignment + prioritised space-time A*);
 # the paper's A* planned each agent alone: see ablation_astar_single.yaml.
 base: exp2_qmix_attn.yaml
-description: QMIX + AttnPolicy + multi-agent A* expert (ensemble 5, target query rate 0.1)
+description: QMIX + AttnPolicy + multi-agent A* expert (ensemble 5, target query rate 0.003)
 algorithm: {ensemble_size: 5}
 expert:
   planner: astar
   planner_kwargs: {}
   uncertainty_threshold: adaptive
-  target_query_rate: 0.1
-  max_query_fraction: 0.25
+  # 0.3% of the env steps (about 900 of 300k): what the LLM expert can afford on 2 CPU cores
+  # (~0.2 s per query); A* gets the same budget so the two experts compare at equal queries.
+  target_query_rate: 0.003
+  max_query_fraction: 0.005

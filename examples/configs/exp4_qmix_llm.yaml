@@ -8,5 +8,7 @@ expert:
   planner: llm
   planner_kwargs: {model: null, device: null, progress: false}
   uncertainty_threshold: adaptive
-  target_query_rate: 0.1
-  max_query_fraction: 0.25
+  # 0.3% of the env steps (about 900 of 300k): what the LLM expert can afford on 2 CPU cores
+  # (~0.2 s per query); A* gets the same budget so the two experts compare at equal queries.
+  target_query_rate: 0.003
+  max_query_fraction: 0.005

@@ -48,6 +48,17 @@ def test_staggered_episodes_from_two_envs_are_stored_whole():
     assert not buf.complete[2] and buf.obs[2, 0, 0, 0] == 100
 
 
+def test_end_open_episodes_restarts_every_env_in_a_fresh_slot():
+    buf = EpisodeReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=2, max_episode_length=5)
+    buf.add(batch([0, 10]), batch([1, 11]), np.zeros((2, 2)), np.zeros(2), np.array([False, False]), [{}, {}])
+    buf.end_open_episodes()  # e.g. a resumed run whose envs were reset
+    buf.add(batch([50, 60]), batch([51, 61]), np.zeros((2, 2)), np.zeros(2), np.array([True, True]), [{}, {}])
+    assert buf.n_complete() == 2 and buf.size() == 2  # the cut episodes are never sampled
+    done = np.flatnonzero(buf.complete)
+    np.testing.assert_array_equal(np.sort(buf.obs[done, 0, 0, 0]), [50, 60])  # new slots, starting at step 0
+    assert not buf.complete[:2].any()
+
+
 def test_long_episode_continues_in_a_new_slot():
     buf = EpisodeReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=2)
     for t in range(5):

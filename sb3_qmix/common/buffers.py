@@ -171,6 +171,15 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.state[slots, t] = obs["state"][envs]
         self.action_mask[slots, t] = obs["action_mask"][envs]
 
+    def end_open_episodes(self) -> None:
+        """Drop the half-written episode of every env: their next ``add`` opens a new slot.
+
+        For a buffer restored while its envs were reset (a resumed run): the unfinished
+        episodes stay unsampled (only finished slots are) until their slots are reused.
+        """
+        self._slot[:] = -1
+        self._step[:] = 0
+
     # ----------------------------------------------------------------- reading
     def size(self) -> int:
         """Number of transitions in finished episodes (what can be sampled)."""

@@ -138,17 +138,6 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
-def _end_open_episodes(buffer: Any) -> None:
-    """Stop the loaded buffer's half-written episodes (a checkpoint taken off an episode boundary).
-
-    The envs are reset on resume, so their next steps must open new episode slots. The buffer
-    has no public method for it; its per-env slot pointer (-1: none) is what ``add`` reads.
-    """
-    slots = getattr(buffer, "_slot", None)
-    if slots is not None:
-        slots[:] = -1
-
-
 def train_run(job: RunJob) -> RunOutcome:
     """Train one run to its end (resuming from its latest checkpoint) and write ``result.json``.
 
@@ -215,8 +204,7 @@ def _train(job: RunJob) -> dict[str, Any]:
         if checkpoint.buffer_path is not None:
             model.load_replay_buffer(checkpoint.buffer_path)
             model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
-            if not state.get("episode_boundary", True):
-                _end_open_episodes(model.replay_buffer)
+            model.replay_buffer.end_open_episodes()  # the envs restart: no episode goes on across the resume
         if expert is not None:
             for key, value in state.get("expert", {}).items():
                 setattr(expert, key, value)

@@ -6,7 +6,8 @@
 
 The clock starts when the process does (a cold start: imports and model construction included)
 and excludes only the periodic evaluations, which run on a separate ``VecSimpleSpread`` (same
-dynamics as mpe2, verified step by step in the tests) with greedy actions. Prints one line per evaluation and a summary: throughput, the update-to-data ratio
+dynamics as mpe2, verified step by step in the tests) with greedy actions. Prints one line per
+evaluation and a summary: throughput, the update-to-data ratio
 (gradient updates of ``batch_size`` episodes per collected episode), and the training wall
 time at which the evaluation return first reached ``--target``; the final model is also
 evaluated on mpe2's own simple_spread (100 episodes).
@@ -57,7 +58,9 @@ class TimedEvaluation(BaseCallback):
         began, seconds = time.perf_counter(), self.train_seconds()
         mean, std = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.episodes, deterministic=True)
         self.eval_seconds += time.perf_counter() - began
-        row = dict(timesteps=self.num_timesteps, train_seconds=round(seconds, 1), mean=round(float(mean), 2), std=round(float(std), 2))
+        row = dict(
+            timesteps=self.num_timesteps, train_seconds=round(seconds, 1), mean=round(float(mean), 2), std=round(float(std), 2)
+        )
         self.rows.append(row)
         if self.time_to_target is None and mean >= self.target:
             self.time_to_target = seconds

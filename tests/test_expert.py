@@ -200,6 +200,24 @@ def test_adaptive_threshold_in_training_gives_about_the_target_rate():
     assert cb.n_failures == 0 and cb.n_expert_steps == cb.n_queries == model.replay_buffer.expert.sum()
 
 
+def test_state_dict_carries_counters_and_the_adaptive_threshold_over():
+    rng = np.random.default_rng(0)
+    kwargs = dict(target_query_rate=0.1, warmup_steps=0, max_query_fraction=1.0)
+    first = attached(qmix(ensemble_size=2, n_envs=8), ExpertExplorationCallback(ConstPlanner(), **kwargs))
+    for _ in range(300):
+        drive(first.model, 5.0 * rng.lognormal(0.0, 0.5, size=8))
+    state = json.loads(json.dumps(first.state_dict()))  # what a checkpoint writes and reads
+    resumed = attached(qmix(ensemble_size=2, n_envs=8, seed=1), ExpertExplorationCallback(ConstPlanner(), **kwargs))
+    resumed.load_state_dict(state)
+    assert (resumed.n_steps, resumed.n_queries) == (first.n_steps, first.n_queries) and first.n_queries > 0
+    assert resumed._current_threshold() == pytest.approx(first._current_threshold())
+    fresh = attached(qmix(ensemble_size=2, n_envs=8, seed=1), ExpertExplorationCallback(ConstPlanner(), **kwargs))
+    assert fresh._current_threshold() == np.inf, "without the state a resumed run starts its threshold again"
+    # the resumed one asks the expert at the target rate from its first step on
+    flags = [drive(resumed.model, 5.0 * rng.lognormal(0.0, 0.5, size=8)) for _ in range(100)]
+    assert 0.05 < np.mean(flags) < 0.2
+
+
 def test_max_query_fraction_is_a_hard_budget():
     model = qmix(ensemble_size=2, n_envs=8)
     cb = attached(

@@ -234,6 +234,39 @@ class ExpertExplorationCallback(BaseCallback):
         """Fraction of the env steps seen so far that were handed to the expert."""
         return self.n_queries / self.n_steps if self.n_steps else 0.0
 
+    def state_dict(self) -> dict[str, Any]:
+        """What a resumed run needs to go on where this one stopped (JSON-serialisable).
+
+        :return: the counters and the adaptive threshold's state (its log value and the recent
+            uncertainties it started from); open plans are not kept, since the envs restart.
+        """
+        return {
+            "n_steps": int(self.n_steps),
+            "n_queries": int(self.n_queries),
+            "n_expert_steps": int(self.n_expert_steps),
+            "n_plans": int(self.n_plans),
+            "n_failures": int(self.n_failures),
+            "log_threshold": self._log_threshold,
+            "recent": self._recent[: min(self._n_recent, self.window)].tolist(),
+            "n_recent": int(self._n_recent),
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore what :meth:`state_dict` returned (call before ``learn``).
+
+        :param state: a :meth:`state_dict`; missing keys keep their current values.
+        """
+        for key in ("n_steps", "n_queries", "n_expert_steps", "n_plans", "n_failures"):
+            if key in state:
+                setattr(self, key, int(state[key]))
+        if "log_threshold" in state:
+            self._log_threshold = None if state["log_threshold"] is None else float(state["log_threshold"])
+        if "recent" in state:
+            recent = np.asarray(state["recent"], dtype=np.float64)[-self.window :]
+            self._recent[:] = 0.0
+            self._recent[: recent.size] = recent
+            self._n_recent = int(state.get("n_recent", recent.size))
+
     def on_expert_step(self, obs: ObsSlice, actions: np.ndarray) -> None:
         """Called for every env step whose joint action the expert chose; records it.
 

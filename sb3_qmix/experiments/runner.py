@@ -16,11 +16,10 @@ latest checkpoint (``QMIX.load`` + ``load_replay_buffer`` + ``learn(remaining,
 reset_num_timesteps=False)``), or from scratch when it has none. What a restart keeps: the
 model and its optimizers, the replay buffer, ``num_timesteps`` (so epsilon and the other
 schedules go on), the expert's counters (queries, expert steps, plans, failures: the query rate
-goes on), wall and training time, the evaluation curve up to the checkpoint, the TensorBoard run.
-What restarts: the training envs (reset, seeded with ``seed + num_timesteps``), the adaptive
-threshold of the expert (re-initialised from the first uncertainties after the restart, as at the
-end of warm-up), and the random generators' streams, so a resumed run is not bit-identical to
-an uninterrupted one.
+goes on) and adaptive threshold (``ExpertExplorationCallback.state_dict``), wall and training
+time, the evaluation curve up to the checkpoint, the TensorBoard run. What restarts: the
+training envs (reset, seeded with ``seed + num_timesteps``), open expert plans, and the random
+generators' streams, so a resumed run is not bit-identical to an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -206,8 +205,7 @@ def _train(job: RunJob) -> dict[str, Any]:
             model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
             model.replay_buffer.end_open_episodes()  # the envs restart: no episode goes on across the resume
         if expert is not None:
-            for key, value in state.get("expert", {}).items():
-                setattr(expert, key, value)
+            expert.load_state_dict(state.get("expert_state", state.get("expert", {})))
         print(f"{job.experiment} seed {job.seed}: resuming from step {checkpoint.num_timesteps}", flush=True)
     resumed_from = [*state.get("resumed_from", []), *([checkpoint.num_timesteps] if checkpoint else [])]
 
@@ -230,6 +228,7 @@ def _train(job: RunJob) -> dict[str, Any]:
             "wall_time": evaluator.wall_time,
             "train_time": evaluator.train_time,
             "expert": {key: int(getattr(expert, key)) for key in counters} if expert is not None else {},
+            "expert_state": expert.state_dict() if expert is not None else {},
             "resumed_from": resumed_from,
         }
 

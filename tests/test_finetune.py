@@ -175,3 +175,58 @@ def test_finetune_default_model(astar_dataset: Path, tmp_path: Path) -> None:
     obs = {"obs": np.array([records[0]["obs"]], dtype=np.float32), "action_mask": np.array([records[0]["action_mask"]])}
     actions, _ = planner.predict(obs)
     assert actions.shape == (1, 3) and planner.invalid_rate == 0.0
+
+
+def test_training_loss_is_the_planners_choice_with_or_without_a_shared_prefix(astar_dataset: Path, tiny: tuple) -> None:
+    """The default loss is the cross-entropy of the logits the planner compares (the action tokens),
+    and running the instructions once per batch (``share_prefix``) gives the same loss and gradients."""
+    import torch
+
+    from sb3_qmix.finetune.lora import _answer_loss, _Collator, _Examples, record_prompt
+    from sb3_qmix.planners import LLMPlanner
+
+    model, tokenizer = tiny
+    planner = LLMPlanner(copy.deepcopy(model), tokenizer, dtype="float32", use_prefix_cache=False)
+    records = read_dataset(astar_dataset)[:5]
+    examples = _Examples(planner, records)
+    items = [examples[i] for i in range(len(examples))]
+    shared, full = _Collator(planner.pad_id, planner.dtype)(items), _Collator(planner.pad_id, planner.dtype, False)(items)
+    assert shared["prefix_ids"].shape[1] > 0 and full["prefix_ids"].numel() == 0
+    assert shared["input_ids"].shape[1] < full["input_ids"].shape[1]  # the rows hold only the states
+
+    logits = planner.score_prompts([record_prompt(planner.prompt, r) for r in records], 3, 5)  # (5, 3, 5)
+    expected = torch.nn.functional.cross_entropy(logits.flatten(0, 1), torch.tensor([r["actions"] for r in records]).flatten())
+    losses, grads = [], []
+    for batch in (shared, full):
+        planner.model.zero_grad()
+        for p in planner.model.parameters():
+            p.requires_grad_(True)
+        loss = _answer_loss(planner.model, batch)
+        loss.backward()
+        losses.append(loss.detach())
+        grads.append(planner.model.get_input_embeddings().weight.grad.clone())
+    assert torch.allclose(losses[0], expected, atol=1e-4) and torch.allclose(losses[1], expected, atol=1e-4)
+    assert torch.allclose(grads[0], grads[1], atol=1e-5)
+    vocab = _answer_loss(planner.model, full, "vocab")
+    assert vocab > losses[1]  # the whole vocabulary spreads probability beyond the five actions
+    with pytest.raises(ValueError, match="loss_on"):
+        _answer_loss(planner.model, full, "tokens")
+
+
+def test_finetune_with_a_separate_held_out_set(astar_dataset: Path, tiny: tuple, tmp_path: Path) -> None:
+    from transformers import TrainerCallback
+
+    from sb3_qmix.finetune import finetune_planner
+
+    class Stop(TrainerCallback):
+        def on_step_end(self, args, state, control, **kwargs):  # type: ignore[no-untyped-def]
+            control.should_training_stop = True
+            return control
+
+    records = read_dataset(astar_dataset)
+    model, tokenizer = tiny
+    result = finetune_planner(records[:20], copy.deepcopy(model), tmp_path / "lora", tokenizer=tokenizer, max_steps=3,
+                              batch_size=4, eval_dataset=records[20:], callbacks=[Stop()], bf16=True,
+                              training_args={"warmup_steps": 0.5}, progress=False)  # fmt: skip
+    assert result.n_train == 20 and result.n_eval == 10 and result.steps == 1  # the callback stopped it
+    assert result.eval_accuracy is not None and np.isfinite(result.train_loss)

@@ -3,7 +3,9 @@
 Training sees exactly the tokens :class:`~sb3_qmix.planners.LLMPlanner` scores at planning
 time: each record becomes one tree-shaped row (the prompt, then one cue branch per agent,
 see :func:`~sb3_qmix.planners.llm.build_tree_batch`) and the loss is the cross-entropy of the
-expert's action token at each branch end, nothing else (no loss on prompt tokens).
+expert's action token at each branch end, nothing else (no loss on prompt tokens). By default
+that cross-entropy is taken over the action tokens only, the choice the planner makes; the
+fixed instructions are run once per batch, not once per record, as at planning time.
 """
 
 from __future__ import annotations
@@ -92,7 +94,13 @@ class _Examples:
                 raise ValueError(f"record {i}: answer {record['answer']!r} does not parse to its actions {record['actions']}")
             prefix, state = planner.prompt_ids(record_prompt(planner.prompt, record))
             tokens = planner.action_token_ids(n_agents, n_actions).cpu().numpy()
-            self.items.append({"row": prefix + state, "cues": planner.cue_ids(n_agents), "labels": tokens[actions].tolist()})
+            self.items.append(
+                {
+                    "prefix": prefix, "state": state, "cues": planner.cue_ids(n_agents),
+                    "labels": tokens[actions].tolist(), "actions": actions.tolist(), "action_tokens": tokens.tolist(),
+                    "mask": (np.ones((n_agents, n_actions)) if mask is None else mask).astype(bool).tolist(),
+                }
+            )  # fmt: skip
 
     def __len__(self) -> int:
         return len(self.items)
@@ -102,19 +110,45 @@ class _Examples:
 
 
 class _Collator:
-    """Pad a list of examples into a :class:`TreeBatch` plus labels (-100 where no agent)."""
+    """Pad a list of examples into a :class:`TreeBatch` plus labels (-100 where no agent).
 
-    def __init__(self, pad_id: int, dtype: Any) -> None:
-        self.pad_id, self.dtype = pad_id, dtype
+    When every example of the batch starts with the same instructions (one task size) and
+    ``share_prefix`` is on, the instructions go into ``prefix_ids`` once and the rows hold only
+    the states: the loss runs the prefix once and lets every row attend to its keys and values,
+    as the planner's prefix cache does. Also returns, per agent, the action a label stands for
+    (``action_labels``), the vocabulary tokens of the actions and the action mask, for the loss
+    over the action tokens only.
+    """
+
+    def __init__(self, pad_id: int, dtype: Any, share_prefix: bool = True) -> None:
+        self.pad_id, self.dtype, self.share_prefix = pad_id, dtype, share_prefix
 
     def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
         import torch
 
-        batch = build_tree_batch([x["row"] for x in items], [x["cues"] for x in items], pad_id=self.pad_id, dtype=self.dtype)
-        labels = torch.full(batch.answer_index.shape, -100, dtype=torch.long)
+        prefixes = {tuple(x["prefix"]) for x in items}
+        shared = self.share_prefix and len(prefixes) == 1 and len(items[0]["prefix"]) > 0
+        rows = [x["state"] if shared else x["prefix"] + x["state"] for x in items]
+        prefix = items[0]["prefix"] if shared else []
+        batch = build_tree_batch(
+            rows, [x["cues"] for x in items], prefix_len=len(prefix), pad_id=self.pad_id, dtype=self.dtype
+        )
+        n_agents = batch.answer_index.shape[1]
+        n_actions = max(len(x["action_tokens"]) for x in items)
+        labels = torch.full((len(items), n_agents), -100, dtype=torch.long)
+        action_labels = torch.full((len(items), n_agents), -100, dtype=torch.long)
+        action_tokens = torch.zeros((len(items), n_actions), dtype=torch.long)
+        action_mask = torch.zeros((len(items), n_agents, n_actions), dtype=torch.bool)
         for r, item in enumerate(items):
-            labels[r, : len(item["labels"])] = torch.tensor(item["labels"])
-        return {**asdict_shallow(batch), "labels": labels}
+            n, a = len(item["labels"]), len(item["action_tokens"])
+            labels[r, :n] = torch.tensor(item["labels"])
+            action_labels[r, :n] = torch.tensor(item["actions"])
+            action_tokens[r, :a] = torch.tensor(item["action_tokens"])
+            action_mask[r, :n, :a] = torch.tensor(item["mask"])
+        return {
+            **asdict_shallow(batch), "labels": labels, "action_labels": action_labels, "action_tokens": action_tokens,
+            "action_mask": action_mask, "prefix_ids": torch.tensor([prefix], dtype=torch.long),
+        }  # fmt: skip
 
 
 def asdict_shallow(batch: TreeBatch) -> dict[str, Any]:
@@ -122,14 +156,52 @@ def asdict_shallow(batch: TreeBatch) -> dict[str, Any]:
     return {name: getattr(batch, name) for name in TreeBatch.__dataclass_fields__}
 
 
-def _answer_loss(model: Any, inputs: dict[str, Any]) -> Any:
-    """Cross-entropy of the label token at each branch end, over the whole vocabulary."""
+def _prefix_cache(model: Any, prefix_ids: Any, n_rows: int) -> Any:
+    """Key/value cache of the shared instructions, computed with gradients and expanded to the batch."""
+    import torch
+    from transformers import DynamicCache
+
+    from sb3_qmix.planners.llm import _cache_kwarg, _unwrap, decoder_of
+
+    decoder = decoder_of(model)
+    try:
+        cache = DynamicCache(config=_unwrap(model).config)
+    except TypeError:  # transformers < 4.56
+        cache = DynamicCache()
+    length = prefix_ids.shape[1]
+    decoder(
+        input_ids=prefix_ids, position_ids=torch.arange(length, device=prefix_ids.device)[None], use_cache=True,
+        **{_cache_kwarg(decoder): cache},
+    )  # fmt: skip
+    cache.batch_repeat_interleave(n_rows)  # differentiable: the gradients of all rows add up on the prefix
+    return cache
+
+
+def _answer_loss(model: Any, inputs: dict[str, Any], loss_on: str = "actions") -> Any:
+    """Cross-entropy of the expert's choice at each branch end.
+
+    :param loss_on: ``"actions"``: over the available action tokens only (what the planner
+        compares); ``"vocab"``: over the whole vocabulary
+    """
     import torch
 
     batch = TreeBatch(**{k: inputs[k] for k in TreeBatch.__dataclass_fields__})
-    hidden = answer_hidden_states(model, batch)  # (B, N, H)
-    logits = head_logits(model, hidden).float()  # (B, N, V): only B*N positions, not every token
-    return torch.nn.functional.cross_entropy(logits.flatten(0, 1), inputs["labels"].flatten(), ignore_index=-100)
+    prefix_ids = inputs.get("prefix_ids")
+    cache = None
+    if prefix_ids is not None and prefix_ids.numel() > 0:
+        cache = _prefix_cache(model, prefix_ids, batch.input_ids.shape[0])
+    hidden = answer_hidden_states(model, batch, cache)  # (B, N, H)
+    if loss_on == "vocab" or "action_tokens" not in inputs:
+        logits = head_logits(model, hidden).float()  # (B, N, V): only B*N positions, not every token
+        return torch.nn.functional.cross_entropy(logits.flatten(0, 1), inputs["labels"].flatten(), ignore_index=-100)
+    if loss_on != "actions":
+        raise ValueError(f"loss_on must be 'actions' or 'vocab', got {loss_on!r}")
+    tokens = inputs["action_tokens"]  # (B, A); rows of one batch share them when the task size is shared
+    if not bool((tokens == tokens[:1]).all()):
+        raise ValueError("loss_on='actions' needs the same action tokens in every record of a batch")
+    logits = head_logits(model, hidden, tokens[0])  # (B, N, A) float32, soft-capped as at planning time
+    logits = logits.masked_fill(~inputs["action_mask"], torch.finfo(logits.dtype).min)
+    return torch.nn.functional.cross_entropy(logits.flatten(0, 1), inputs["action_labels"].flatten(), ignore_index=-100)
 
 
 def _accuracy(planner: LLMPlanner, records: list[dict[str, Any]], batch_size: int) -> float | None:
@@ -172,6 +244,12 @@ def finetune_planner(
     chat_template: Any = None,
     device: str | None = None,
     dtype: Any = "float32",
+    bf16: bool = False,
+    loss_on: str = "actions",
+    share_prefix: bool = True,
+    eval_dataset: str | os.PathLike | list[dict[str, Any]] | None = None,
+    training_args: dict[str, Any] | None = None,
+    callbacks: list[Any] | None = None,
     logging_steps: int = 10,
     progress: bool = True,
 ) -> FinetuneResult:
@@ -191,12 +269,27 @@ def finetune_planner(
     :param max_steps: stop after this many optimisation steps (-1: use ``epochs``)
     :param learning_rate: AdamW learning rate
     :param batch_size: records per step
-    :param eval_fraction: fraction of records held out for evaluation (loss and accuracy)
+    :param eval_fraction: fraction of records held out for evaluation (loss and accuracy);
+        ignored when ``eval_dataset`` is given
     :param seed: seeds the split, LoRA initialisation and data order
     :param prompt: the prompt format the records were written with (default PlanningPrompt)
     :param chat_template: conversation template, as for :class:`~sb3_qmix.planners.LLMPlanner`
     :param device: training device (CUDA when available when None)
     :param dtype: dtype of the base weights while training (float32 is the safe choice on CPU)
+    :param bf16: run forward and backward under bfloat16 autocast (the Trainer's ``bf16``),
+        weights and LoRA parameters staying in ``dtype``; about twice as fast on CPUs with
+        AMX / AVX512-BF16 and on recent GPUs
+    :param loss_on: ``"actions"``: cross-entropy over the available action tokens only, the
+        choice the planner makes; ``"vocab"``: over the whole vocabulary (spends part of the
+        update on pushing the action tokens above every other word)
+    :param share_prefix: run the fixed instructions once per batch instead of once per record
+        (same loss and gradients; fewer tokens per step)
+    :param eval_dataset: held-out records (a JSONL file or records), e.g. from other env
+        seeds; when None, ``eval_fraction`` of ``dataset`` is held out
+    :param training_args: further ``transformers.TrainingArguments`` (e.g. ``warmup_steps``,
+        ``lr_scheduler_type``); they override the ones set here
+    :param callbacks: ``transformers.TrainerCallback`` objects for the Trainer (e.g. one that
+        stops training at a wall-clock limit)
     :param logging_steps: steps between loss reports
     :param progress: show the Trainer's progress bar
     :return: losses and held-out accuracy before and after
@@ -215,6 +308,10 @@ def finetune_planner(
     n_eval = min(max(n_eval, 1 if eval_fraction > 0 and len(records) > 1 else 0), len(records) - 1)
     eval_records = [records[i] for i in order[:n_eval]]
     train_records = [records[i] for i in order[n_eval:]]
+    if eval_dataset is not None:
+        eval_records, train_records = read_dataset(eval_dataset), [records[i] for i in order]
+    if loss_on not in ("actions", "vocab"):
+        raise ValueError(f"loss_on must be 'actions' or 'vocab', got {loss_on!r}")
 
     torch.manual_seed(seed)
     planner = LLMPlanner(
@@ -234,12 +331,12 @@ def finetune_planner(
 
     class AnswerTrainer(transformers.Trainer):  # type: ignore[name-defined]
         def compute_loss(self, model: Any, inputs: dict[str, Any], return_outputs: bool = False, **kwargs: Any) -> Any:
-            loss = _answer_loss(model, inputs)
+            loss = _answer_loss(model, inputs, loss_on)
             return (loss, {"loss": loss}) if return_outputs else loss
 
     output_dir = Path(output_dir)
     scratch = tempfile.TemporaryDirectory(prefix="sb3_qmix_trainer")  # no checkpoints are kept: only the adapter
-    args = transformers.TrainingArguments(
+    options: dict[str, Any] = dict(
         output_dir=scratch.name,
         per_device_train_batch_size=batch_size,
         per_device_eval_batch_size=batch_size,
@@ -257,10 +354,13 @@ def finetune_planner(
         use_cpu=planner.device.type == "cpu",
         seed=seed,
         dataloader_num_workers=0,
+        bf16=bf16,
     )
+    options.update(training_args or {})
+    args = transformers.TrainingArguments(**options)
     trainer = AnswerTrainer(
         model=model, args=args, train_dataset=train_set, eval_dataset=eval_set if len(eval_set) else None,
-        data_collator=_Collator(planner.pad_id, planner.dtype),
+        data_collator=_Collator(planner.pad_id, planner.dtype, share_prefix=share_prefix), callbacks=callbacks,
     )  # fmt: skip
     with scratch:
         output = trainer.train()

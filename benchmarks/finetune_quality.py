@@ -1,0 +1,343 @@
+"""How well a LoRA-fine-tuned LLM planner imitates A* on simple_spread, and what that is worth in the env.
+
+Steps (all on CPU, the default model Gemma 3 270M from PyPI, converted into the cache on first use):
+
+1. collect ``--n-samples`` A* records (``collect_expert_dataset``, seed ``--seed``) for training and
+   ``--n-heldout`` records from other seeds for evaluation; both with the same exploration;
+2. per-agent agreement with A* on the held-out states of the base model (shipped prompt, and the
+   fine-tuning prompt if it differs), and of non-LLM references: random, the Hungarian policy,
+   and A* itself run on the state rounded to the prompt's resolution (what the prompt tells the
+   model: an estimate of how learnable the labels are from the prompt);
+3. fine-tune (``finetune_planner``), timed; a wall-clock guard (``--max-minutes``) stops training;
+4. the same agreement for the fine-tuned planner (``LLMPlanner(adapter=...)``, as shipped: prefix
+   cache, dtype auto), and team return over ``--episodes`` episodes of the real env driven by
+   random, A*, the Hungarian policy, the base and the fine-tuned planner.
+
+Agreement is measured the way the planner acts: argmax over the available action tokens.
+Team return is the sum over agents of the per-agent rewards over a 25-step episode.
+
+Usage (the figures in the docs)::
+
+    nice -n 5 python benchmarks/finetune_quality.py --threads 1 --output-dir runs/finetune
+
+Writes ``summary.json`` and ``summary.md`` into ``--output-dir`` (the adapter into
+``OUTPUT_DIR/gemma-lora``) and, with ``--results``, a copy of the JSON there.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+
+def load_avg() -> list[float]:
+    """:return: the 1, 5 and 15 minute load averages"""
+    return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else []
+
+
+def batched(records: list[dict[str, Any]], size: int) -> Any:
+    """Observation Dicts of ``size`` records at a time, with the records' expert actions."""
+    for start in range(0, len(records), size):
+        chunk = records[start : start + size]
+        yield (
+            {
+                "obs": np.array([r["obs"] for r in chunk], dtype=np.float32),
+                "action_mask": np.array([r["action_mask"] for r in chunk], dtype=np.int8),
+            },
+            np.array([r["actions"] for r in chunk]),
+        )
+
+
+def agreement(predict: Any, records: list[dict[str, Any]], batch: int = 25) -> dict[str, Any]:
+    """Per-agent agreement of ``predict(obs_dict) -> actions`` with the records' A* actions.
+
+    :return: agreement, agreement per action label, the confusion matrix and the time taken
+    """
+    hits, chosen_all, expert_all = 0, [], []
+    start = time.perf_counter()
+    for obs, expert in batched(records, batch):
+        chosen = np.asarray(predict(obs))
+        hits += int((chosen == expert).sum())
+        chosen_all.append(chosen.ravel())
+        expert_all.append(expert.ravel())
+    chosen, expert = np.concatenate(chosen_all), np.concatenate(expert_all)
+    confusion = np.zeros((5, 5), dtype=int)
+    np.add.at(confusion, (expert, chosen), 1)
+    return {
+        "agreement": hits / expert.size,
+        "n_decisions": int(expert.size),
+        "chosen_distribution": (np.bincount(chosen, minlength=5) / chosen.size).round(3).tolist(),
+        "confusion_expert_by_chosen": confusion.tolist(),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def rounded_astar(scale: float) -> Any:
+    """A* that sees only what a prompt of resolution ``1 / scale`` says about the world."""
+    from sb3_qmix.planners import AStarPlanner
+    from sb3_qmix.planners.tasks import WorldView
+
+    planner = AStarPlanner()
+    parse = planner.task.parse
+
+    def rounded(obs: np.ndarray) -> WorldView:
+        view = parse(obs)
+        r = lambda x: np.rint(np.asarray(x) * scale) / scale  # noqa: E731
+        return WorldView(r(view.agent_pos), r(view.agent_vel), r(view.landmark_pos))
+
+    planner.task = _TaskWithParse(planner.task, rounded)
+    return planner
+
+
+def prompt_features(records: list[dict[str, Any]], scale: float) -> np.ndarray:
+    """Per-agent inputs of the MLP reference: the prompt's numbers (rounded as the prompt writes them).
+
+    For agent ``i``: its own line (position, velocity, landmarks and agents relative to it), then
+    every agent's line, then a one-hot of ``i``; shape (n_records * n_agents, features).
+    """
+    from sb3_qmix.planners.tasks import get_task
+
+    view = get_task("simple_spread").parse(np.array([r["obs"] for r in records], dtype=np.float64))
+    r = lambda x: np.rint(x * scale) / scale  # noqa: E731
+    pos, vel, lm = view.agent_pos, view.agent_vel, view.landmark_pos
+    n = pos.shape[1]
+    lines = []
+    for i in range(n):
+        parts = [r(pos[:, i]), r(vel[:, i])] + [r(lm[:, k] - pos[:, i]) for k in range(lm.shape[1])]
+        lines.append(np.concatenate(parts + [r(pos[:, j] - pos[:, i]) for j in range(n) if j != i], -1))
+    own = np.stack(lines, 1)  # (E, N, F)
+    every = np.repeat(own.reshape(len(records), 1, -1), n, axis=1)
+    onehot = np.broadcast_to(np.eye(n), (len(records), n, n))
+    return np.concatenate([own, every, onehot], -1).reshape(len(records) * n, -1).astype(np.float32)
+
+
+def mlp_reference(train: list[dict[str, Any]], heldout: list[dict[str, Any]], scale: float, seed: int) -> dict[str, Any]:
+    """A non-LLM learner on the same records: a 2x256 MLP on the prompt's numbers (Adam, 60 epochs)."""
+    import torch
+
+    torch.manual_seed(seed)
+    x, y = torch.tensor(prompt_features(train, scale)), torch.tensor(np.array([r["actions"] for r in train]).ravel())
+    xt, yt = torch.tensor(prompt_features(heldout, scale)), np.array([r["actions"] for r in heldout]).ravel()
+    mean, std = x.mean(0), x.std(0) + 1e-6
+    net = torch.nn.Sequential(torch.nn.Linear(x.shape[1], 256), torch.nn.ReLU(), torch.nn.Linear(256, 256),
+                              torch.nn.ReLU(), torch.nn.Linear(256, 5))  # fmt: skip
+    opt = torch.optim.Adam(net.parameters(), 1e-3, weight_decay=1e-4)
+    start = time.perf_counter()
+    for _ in range(60):
+        for idx in torch.randperm(len(x)).split(128):
+            loss = torch.nn.functional.cross_entropy(net((x[idx] - mean) / std), y[idx])
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    with torch.no_grad():
+        chosen = net((xt - mean) / std).argmax(-1).numpy()
+    return {"agreement": float((chosen == yt).mean()), "n_decisions": int(yt.size),
+            "seconds": round(time.perf_counter() - start, 1)}  # fmt: skip
+
+
+class _TaskWithParse:
+    """A task adapter whose ``parse`` is replaced (everything else delegated)."""
+
+    def __init__(self, task: Any, parse: Any) -> None:
+        self._task, self.parse = task, parse
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._task, name)
+
+
+def team_returns(planner: Any, episodes: int, n_agents: int, seed: int, rng_seed: int = 0) -> dict[str, float]:
+    """Team return of ``planner`` (None: uniform random) driving ``episodes`` envs stepped together.
+
+    Episode ``k`` is the mpe2 env reset with seed ``seed + k``; every policy plays the same episodes.
+    """
+    from mpe2 import simple_spread_v3
+
+    envs = [simple_spread_v3.parallel_env(N=n_agents, max_cycles=25, local_ratio=0.5) for _ in range(episodes)]
+    obs = [env.reset(seed=seed + k)[0] for k, env in enumerate(envs)]
+    agents = envs[0].possible_agents
+    rng = np.random.default_rng(rng_seed)
+    returns = np.zeros(episodes)
+    start, steps = time.perf_counter(), 0
+    while envs[0].agents:
+        batch = np.stack([np.stack([o[a] for a in agents]) for o in obs])  # (episodes, N, obs_dim)
+        actions = rng.integers(0, 5, batch.shape[:2]) if planner is None else planner.predict({"obs": batch})[0]
+        for k, env in enumerate(envs):
+            obs[k], rewards, _, _, _ = env.step({a: int(actions[k, i]) for i, a in enumerate(agents)})
+            returns[k] += sum(rewards.values())
+        steps += 1
+    return {
+        "mean": float(returns.mean()),
+        "std": float(returns.std()),
+        "episodes": episodes,
+        "seconds_per_step": round((time.perf_counter() - start) / steps, 3),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--n-samples", type=int, default=1800, help="A* training records (the target allows 2000)")
+    parser.add_argument("--n-heldout", type=int, default=300, help="held-out A* records, from other seeds")
+    parser.add_argument("--episodes", type=int, default=20, help="env episodes per policy for the team return")
+    parser.add_argument("--n-agents", type=int, default=3)
+    parser.add_argument("--scale", type=float, default=100.0,
+                        help="prompt resolution of the fine-tuned planner (the shipped default prompt uses 10)")  # fmt: skip
+    parser.add_argument("--epochs", type=float, default=1.0)
+    parser.add_argument("--max-steps", type=int, default=-1)
+    parser.add_argument("--lr", type=float, default=1e-3)
+    parser.add_argument("--lora-r", type=int, default=16)
+    parser.add_argument("--lora-alpha", type=int, default=32)
+    parser.add_argument("--lora-dropout", type=float, default=0.0)
+    parser.add_argument("--batch-size", type=int, default=8)
+    parser.add_argument("--warmup-ratio", type=float, default=0.05, help="warm-up steps as a fraction of all steps")
+    parser.add_argument("--loss-on", default="actions", choices=["actions", "vocab"])
+    parser.add_argument("--dtype", default="bfloat16", help="base weights while training (bfloat16: AMX on this CPU)")
+    parser.add_argument("--max-minutes", type=float, default=29.0, help="wall-clock guard on the fine-tune itself")
+    parser.add_argument("--explore", type=float, default=0.1, help="collect_expert_dataset's exploration")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--heldout-seed", type=int, default=1_000_000)
+    parser.add_argument("--episode-seed", type=int, default=2_000_000)
+    parser.add_argument("--output-dir", default="runs/finetune")
+    parser.add_argument("--results", default=None, help="also write the JSON summary here")
+    parser.add_argument("--skip-base", action="store_true", help="do not evaluate the base model")
+    parser.add_argument("--references-only", action="store_true", help="only the non-LLM agreement references")
+    args = parser.parse_args()
+
+    import torch
+    import transformers
+
+    from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
+    from sb3_qmix.planners import AStarPlanner, HungarianPlanner, LLMPlanner, PlanningPrompt
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    command = "nice -n 5 python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
+    summary: dict[str, Any] = {
+        "command": command,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
+        "settings": vars(args),
+        "load_before": load_avg(),
+    }
+    print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
+    env_kwargs = {"N": args.n_agents}
+    prompt = PlanningPrompt(scale=args.scale)
+
+    start = time.perf_counter()
+    train_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_samples, path=out / "train.jsonl",
+                                        seed=args.seed, prompt=prompt, explore=args.explore, env_kwargs=env_kwargs,
+                                        progress=False)  # fmt: skip
+    heldout_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_heldout, path=out / "heldout.jsonl",
+                                          seed=args.heldout_seed, prompt=prompt, explore=args.explore,
+                                          env_kwargs=env_kwargs, progress=False)  # fmt: skip
+    summary["collect_seconds"] = round(time.perf_counter() - start, 2)
+    train, heldout = read_dataset(train_path), read_dataset(heldout_path)
+    labels = np.array([r["actions"] for r in train]).ravel()
+    summary["train_label_distribution"] = (np.bincount(labels, minlength=5) / labels.size).round(3).tolist()
+    print(f"collected {len(train)} + {len(heldout)} records in {summary['collect_seconds']} s", flush=True)
+
+    def act(planner: Any) -> Any:
+        return lambda obs: planner.predict(obs)[0]
+
+    rng = np.random.default_rng(args.seed)
+    references = {
+        "random": lambda obs: np.array([[rng.choice(np.flatnonzero(m)) for m in env] for env in obs["action_mask"]]),
+        "Hungarian, velocity lead": act(HungarianPlanner()),
+        "Hungarian, no velocity lead": act(HungarianPlanner(velocity_lead=False)),
+        "A* on the state rounded to 1/10 (shipped prompt)": act(rounded_astar(10.0)),
+        f"A* on the state rounded to 1/{args.scale:g} (fine-tuning prompt)": act(rounded_astar(args.scale)),
+    }
+    summary["agreement"] = {name: agreement(fn, heldout) for name, fn in references.items()}
+    summary["agreement"][f"MLP on the prompt's numbers (1/{args.scale:g}), {len(train)} records"] = mlp_reference(
+        train, heldout, args.scale, args.seed
+    )
+    for name, value in summary["agreement"].items():
+        print(f"  agreement {name}: {value['agreement']:.3f}", flush=True)
+
+    if args.references_only:
+        print(json.dumps(summary["agreement"], indent=1))
+        return
+    policies: dict[str, Any] = {"random": None, "A*": AStarPlanner(), "Hungarian, velocity lead": HungarianPlanner()}
+    if not args.skip_base:
+        base = LLMPlanner(seed=args.seed, progress=False)  # the shipped default: Gemma 3 270M, scale-10 prompt
+        summary["agreement"]["base Gemma 3 270M (shipped prompt)"] = agreement(act(base), heldout)
+        if args.scale != base.prompt.scale:
+            base_scaled = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)
+            summary["agreement"][f"base Gemma 3 270M (prompt 1/{args.scale:g})"] = agreement(act(base_scaled), heldout)
+        policies["base Gemma 3 270M"] = base
+        for name in [k for k in summary["agreement"] if k.startswith("base")]:
+            print(f"  agreement {name}: {summary['agreement'][name]['agreement']:.3f}", flush=True)
+
+    class WallClockLimit(transformers.TrainerCallback):  # type: ignore[misc]
+        """Stop training once ``--max-minutes`` have passed (the target: at most 30 minutes)."""
+
+        def on_train_begin(self, *a: Any, **k: Any) -> None:
+            self.start = time.perf_counter()
+
+        def on_step_end(self, args_: Any, state: Any, control: Any, **k: Any) -> Any:
+            if time.perf_counter() - self.start > 60 * args.max_minutes:
+                control.should_training_stop = True
+                summary["stopped_by_wall_clock_at_step"] = int(state.global_step)
+            return control
+
+    adapter = out / "gemma-lora"
+    summary["load_before_finetune"] = load_avg()
+    start, cpu = time.perf_counter(), time.process_time()
+    result = finetune_planner(
+        train, None, adapter, prompt=prompt, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
+        lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps, learning_rate=args.lr,
+        batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype, loss_on=args.loss_on,
+        training_args={"warmup_steps": args.warmup_ratio}, callbacks=[WallClockLimit()], logging_steps=10,
+        progress=False,
+    )  # fmt: skip
+    summary["finetune_seconds"] = round(time.perf_counter() - start, 1)
+    summary["finetune_cpu_seconds"] = round(time.process_time() - cpu, 1)
+    summary["load_after_finetune"] = load_avg()
+    summary["finetune"] = {"steps": result.steps, "n_train": result.n_train, "train_loss": result.train_loss,
+                           "adapter": str(adapter)}  # fmt: skip
+    print(f"fine-tuned {result.steps} steps on {result.n_train} records in {summary['finetune_seconds']} s "
+          f"(train loss {result.train_loss:.3f})", flush=True)  # fmt: skip
+
+    tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
+    summary["agreement"]["fine-tuned Gemma 3 270M"] = agreement(act(tuned), heldout)
+    print(f"  agreement fine-tuned: {summary['agreement']['fine-tuned Gemma 3 270M']['agreement']:.3f}", flush=True)
+    policies["fine-tuned Gemma 3 270M"] = tuned
+
+    summary["team_return"] = {}
+    for name, planner in policies.items():
+        summary["team_return"][name] = team_returns(planner, args.episodes, args.n_agents, args.episode_seed, args.seed)
+        value = summary["team_return"][name]
+        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
+    summary["load_after"] = load_avg()
+
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.results:
+        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.results).write_text(json.dumps(summary, indent=2))
+    lines = [
+        f"`{command}`", "", f"{summary['machine']}; load average before {summary['load_before']}, "
+        f"after {summary['load_after']}", "",
+        f"- collection of {len(train)} + {len(heldout)} A* records: {summary['collect_seconds']} s",
+        f"- fine-tune: {result.steps} steps on {result.n_train} records, {summary['finetune_seconds']} s wall "
+        f"({summary['finetune_cpu_seconds']} s CPU), train loss {result.train_loss:.3f}", "",
+        f"| policy | per-agent agreement with A* ({len(heldout)} held-out states) |", "|---|---|",
+    ]  # fmt: skip
+    lines += [f"| {name} | {v['agreement']:.1%} |" for name, v in summary["agreement"].items()]
+    lines += ["", f"| policy | team return ({args.episodes} episodes, mean ± std) |", "|---|---|"]
+    lines += [f"| {name} | {v['mean']:.1f} ± {v['std']:.1f} |" for name, v in summary["team_return"].items()]
+    (out / "summary.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -157,9 +157,14 @@ def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPar
     parser.add_argument("--learning-rate", type=float, default=2e-4)
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--eval-fraction", type=float, default=0.1, help="records held out for evaluation")
+    parser.add_argument("--eval-dataset", default=None, help="JSONL of held-out records (replaces --eval-fraction)")
+    parser.add_argument(
+        "--loss-on", choices=("actions", "vocab"), default="actions",
+        help="cross-entropy over the allowed action tokens (the planner's choice) or the whole vocabulary",
+    )  # fmt: skip
     parser.add_argument("--scale", type=float, default=10.0, help="the --scale the dataset was collected with")
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA when available)")
-    parser.add_argument("--dtype", default="float32", help="float32, bfloat16, float16")
+    parser.add_argument("--dtype", default="float32", help="float32, bfloat16 (fastest on CPUs with AMX), float16")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=None, help="torch threads")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
@@ -185,7 +190,8 @@ def run_finetune(args: argparse.Namespace) -> int:
         lora_dropout=args.lora_dropout, target_modules=args.target_modules, epochs=args.epochs,
         max_steps=args.max_steps, learning_rate=args.learning_rate, batch_size=args.batch_size,
         eval_fraction=args.eval_fraction, seed=args.seed, prompt=PlanningPrompt(scale=args.scale),
-        device=args.device, dtype=args.dtype, progress=not args.no_progress,
+        device=args.device, dtype=args.dtype, loss_on=args.loss_on, eval_dataset=args.eval_dataset,
+        progress=not args.no_progress,
     )  # fmt: skip
     print(json.dumps(asdict(result), indent=2))
     print(f"load it with: LLMPlanner(adapter={args.output_dir!r})")

@@ -121,3 +121,21 @@ def test_eval_bad_input_exit_codes(ensemble_model, tmp_path, capsys):
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     assert main(["eval", str(tmp_path / "junk.zip")]) == 2
     assert "cannot load a QMIX model" in capsys.readouterr().err
+
+
+def test_collect_then_finetune_from_the_command_line(tmp_path):
+    pytest.importorskip("peft")
+    from sb3_qmix.planners.llm import tiny_random_llm
+
+    model, tokenizer = tiny_random_llm()
+    model.save_pretrained(tmp_path / "tiny")
+    tokenizer.save_pretrained(tmp_path / "tiny")
+    data = tmp_path / "astar.jsonl"
+    assert main(["collect", "-o", str(data), "--n-samples", "12", "--n-agents", "2", "--no-progress"]) == 0
+    assert len(data.read_text().splitlines()) == 12
+    out = tmp_path / "lora"
+    code = main([
+        "finetune", str(data), "-o", str(out), "--base-model", str(tmp_path / "tiny"), "--max-steps", "2",
+        "--batch-size", "4", "--eval-fraction", "0.25", "--loss-on", "actions", "--no-progress", "--threads", "1",
+    ])  # fmt: skip
+    assert code == 0 and (out / "adapter_config.json").exists()

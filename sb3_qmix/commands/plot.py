@@ -17,7 +17,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         help="learning-curve PNGs and a markdown results table from `sb3-qmix benchmark` runs",
         description="Read RUNS_DIR/<experiment>/seed_<n>/{eval.csv,result.json}; write learning_curves*.png "
         "(IQM over seeds with 95%% stratified-bootstrap CIs, as rliable computes them; one figure per env config) "
-        "and results.md (final return, AUC, steps to 90%% of the random-to-scripted gap, expert query rate, wall "
+        "and results.md (final return, AUC, steps to 90% of the random-to-scripted gap, expert query rate, wall "
         "time). Needs the experiments extra: pip install 'sb3_qmix[experiments]'.",
     )
     parser.add_argument("runs_dir", metavar="RUNS_DIR", help="the runs folder of `sb3-qmix benchmark`")

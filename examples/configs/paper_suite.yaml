@@ -12,3 +12,5 @@ experiments:
   - config: exp3_qmix_astar.yaml
   - config: exp4_qmix_llm.yaml
   - config: exp5_qmix_llm_finetuned.yaml
+  # control: the same expert budget given to a uniformly random planner
+  - config: control_random_expert.yaml

@@ -15,7 +15,7 @@ def train_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> fl
     return fit_two_step(policy, mixer, seed, steps)[1]
 
 
-def fit_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> tuple[QMIX, float]:
+def fit_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000, **agent_kwargs) -> tuple[QMIX, float]:
     env = make_ma_vec_env("two_step_v0", seed=seed)
     model = QMIX(
         policy,
@@ -34,7 +34,7 @@ def fit_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> tupl
         td_lambda=0.0,
         gamma=0.99,
         learning_rate=5e-4,
-        policy_kwargs=dict(hidden_dim=32),
+        policy_kwargs=dict(hidden_dim=32, **agent_kwargs),
     )
     model.learn(steps)
     mean_return, _ = evaluate_policy(model, model.get_env(), n_eval_episodes=2, deterministic=True)
@@ -44,6 +44,13 @@ def fit_two_step(policy: str, mixer: str, seed: int, steps: int = 1_000) -> tupl
 @pytest.mark.parametrize("policy", ["MlpPolicy", "RnnPolicy", "AttnPolicy"])
 def test_qmix_learns_the_optimal_joint_policy(policy):
     assert train_two_step(policy, "qmix", seed=0) == OPTIMAL_RETURN
+
+
+def test_lstm_variant_learns_the_optimal_joint_policy():
+    # The paper's experiment 1 swaps the GRU for an LSTM; it must solve the known-answer task too.
+    model, mean_return = fit_two_step("RnnPolicy", "qmix", seed=0, rnn_type="lstm")
+    assert model.policy.agent_net.rnn_type == "lstm"
+    assert mean_return == pytest.approx(8.0)
 
 
 def test_td_target_uses_the_stored_actions():

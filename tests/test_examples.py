@@ -27,6 +27,11 @@ CASES: dict[str, tuple[str, list[str], list[str]]] = {
         ],
         ["model.zip"],
     ),
+    "fast_preset.py": (
+        "--total-timesteps 3200 --learning-starts 1600 --n-eval-episodes 1",
+        [rf"trained 3200 env steps in {NUMBER} s", rf"mean team return over 1 episodes: {NUMBER} \+/- {NUMBER}"],
+        [],
+    ),
     "two_step_game.py": (
         "--total-timesteps 1000",
         # The docs quote this output (guide/mixers.md); tests/test_two_step_learning.py covers more seeds.

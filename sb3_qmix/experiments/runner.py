@@ -137,6 +137,10 @@ def _init_worker(threads: int) -> None:
     torch.set_num_threads(threads)
 
 
+#: the expert's counters a result.json reports (its adaptive-threshold state stays in the checkpoints)
+EXPERT_COUNTERS = ("n_steps", "n_queries", "n_expert_steps", "n_plans", "n_failures")
+
+
 def train_run(job: RunJob) -> RunOutcome:
     """Train one run to its end (resuming from its latest checkpoint) and write ``result.json``.
 
@@ -205,7 +209,7 @@ def _train(job: RunJob) -> dict[str, Any]:
             model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
             model.replay_buffer.end_open_episodes()  # the envs restart: no episode goes on across the resume
         if expert is not None:
-            expert.load_state_dict(state.get("expert_state", state.get("expert", {})))
+            expert.load_state_dict(state.get("expert", {}))
         print(f"{job.experiment} seed {job.seed}: resuming from step {checkpoint.num_timesteps}", flush=True)
     resumed_from = [*state.get("resumed_from", []), *([checkpoint.num_timesteps] if checkpoint else [])]
 
@@ -223,12 +227,10 @@ def _train(job: RunJob) -> dict[str, Any]:
     )
 
     def run_state() -> dict[str, Any]:
-        counters = ("n_steps", "n_queries", "n_expert_steps", "n_plans", "n_failures")
         return {
             "wall_time": evaluator.wall_time,
             "train_time": evaluator.train_time,
-            "expert": {key: int(getattr(expert, key)) for key in counters} if expert is not None else {},
-            "expert_state": expert.state_dict() if expert is not None else {},
+            "expert": expert.state_dict() if expert is not None else {},
             "resumed_from": resumed_from,
         }
 
@@ -258,7 +260,7 @@ def _train(job: RunJob) -> dict[str, Any]:
         "wall_time": final_state["wall_time"],
         "train_time": final_state["train_time"],
         "query_rate": float(expert.query_rate) if expert is not None else None,
-        **{key: value for key, value in final_state["expert"].items()},
+        **{key: final_state["expert"][key] for key in EXPERT_COUNTERS if key in final_state["expert"]},
         "resumed_from": resumed_from,
         "sb3_qmix": __version__,
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

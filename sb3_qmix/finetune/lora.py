@@ -29,6 +29,7 @@ from sb3_qmix.planners.llm import (
     answer_hidden_states,
     build_tree_batch,
     head_logits,
+    prefix_key_values,
 )
 from sb3_qmix.planners.prompts import PlanningPrompt, Prompt
 
@@ -158,21 +159,7 @@ def asdict_shallow(batch: TreeBatch) -> dict[str, Any]:
 
 def _prefix_cache(model: Any, prefix_ids: Any, n_rows: int) -> Any:
     """Key/value cache of the shared instructions, computed with gradients and expanded to the batch."""
-    import torch
-    from transformers import DynamicCache
-
-    from sb3_qmix.planners.llm import _cache_kwarg, _unwrap, decoder_of
-
-    decoder = decoder_of(model)
-    try:
-        cache = DynamicCache(config=_unwrap(model).config)
-    except TypeError:  # transformers < 4.56
-        cache = DynamicCache()
-    length = prefix_ids.shape[1]
-    decoder(
-        input_ids=prefix_ids, position_ids=torch.arange(length, device=prefix_ids.device)[None], use_cache=True,
-        **{_cache_kwarg(decoder): cache},
-    )  # fmt: skip
+    cache = prefix_key_values(model, prefix_ids)
     cache.batch_repeat_interleave(n_rows)  # differentiable: the gradients of all rows add up on the prefix
     return cache
 
@@ -304,12 +291,13 @@ def finetune_planner(
     if not 0.0 <= eval_fraction < 1.0:
         raise ValueError(f"eval_fraction must be in [0, 1), got {eval_fraction}")
     order = np.random.default_rng(seed).permutation(len(records))
-    n_eval = int(round(eval_fraction * len(records)))
-    n_eval = min(max(n_eval, 1 if eval_fraction > 0 and len(records) > 1 else 0), len(records) - 1)
-    eval_records = [records[i] for i in order[:n_eval]]
-    train_records = [records[i] for i in order[n_eval:]]
     if eval_dataset is not None:
         eval_records, train_records = read_dataset(eval_dataset), [records[i] for i in order]
+    else:
+        n_eval = int(round(eval_fraction * len(records)))
+        n_eval = min(max(n_eval, 1 if eval_fraction > 0 and len(records) > 1 else 0), len(records) - 1)
+        eval_records = [records[i] for i in order[:n_eval]]
+        train_records = [records[i] for i in order[n_eval:]]
     if loss_on not in ("actions", "vocab"):
         raise ValueError(f"loss_on must be 'actions' or 'vocab', got {loss_on!r}")
 

@@ -491,6 +491,28 @@ def _cache_kwarg(decoder: Any) -> str:
     return "cache" if "cache" in params else "past_key_values"
 
 
+def prefix_key_values(model: Any, prefix_ids: torch.Tensor) -> Any:
+    """Key/value cache of a shared prompt prefix, run once through the model's decoder.
+
+    Gradients flow through it as the caller's context allows (none under ``torch.no_grad``).
+
+    :param model: the causal LM (a PEFT wrapper is fine)
+    :param prefix_ids: ``(1, L)`` token ids of the prefix, at positions ``0 .. L-1``
+    :return: a ``transformers.DynamicCache`` for one row
+    """
+    import torch
+    from transformers import DynamicCache
+
+    decoder = decoder_of(model)
+    try:
+        cache = DynamicCache(config=_unwrap(model).config)
+    except TypeError:  # transformers < 4.56
+        cache = DynamicCache()
+    positions = torch.arange(prefix_ids.shape[1], device=prefix_ids.device)[None]
+    decoder(input_ids=prefix_ids, position_ids=positions, use_cache=True, **{_cache_kwarg(decoder): cache})
+    return cache
+
+
 def answer_hidden_states(model: Any, batch: TreeBatch, cache: Any = None) -> torch.Tensor:
     """Run the transformer stack once and return the hidden states at the branch ends.
 
@@ -728,22 +750,10 @@ class LLMPlanner(BasePlanner):
     def _prefix_cache_for(self, prefix: list[int], n_rows: int) -> Any:
         """A fresh copy of the prefix's key/value cache, expanded to ``n_rows`` rows."""
         import torch
-        from transformers import DynamicCache
 
         key = tuple(prefix)
         if key not in self._prefix_cache:
-            decoder = decoder_of(self.model)
-            try:
-                cache = DynamicCache(config=_unwrap(self.model).config)
-            except TypeError:  # transformers < 4.56
-                cache = DynamicCache()
-            ids = torch.tensor([prefix], dtype=torch.long, device=self.device)
-            decoder(
-                input_ids=ids,
-                position_ids=torch.arange(len(prefix), device=self.device)[None],
-                use_cache=True,
-                **{_cache_kwarg(decoder): cache},
-            )
+            cache = prefix_key_values(self.model, torch.tensor([prefix], dtype=torch.long, device=self.device))
             if len(self._prefix_cache) >= 8:  # one entry per task size; bound it anyway
                 self._prefix_cache.pop(next(iter(self._prefix_cache)))
             self._prefix_cache[key] = cache

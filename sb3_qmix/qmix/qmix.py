@@ -375,6 +375,15 @@ class QMIX(OffPolicyAlgorithm):
         state_t = th.as_tensor(state, dtype=th.float32, device=self.device)
         return self.ensemble.std(q_greedy, state_t).cpu().numpy() * self._q_unit()
 
+    def _hidden_from(self, state: np.ndarray | None, batch_size: int) -> th.Tensor | None:
+        """The hidden state a caller passed as ``(B, n_agents, H)`` (zeros when ``None``); ``None`` if not recurrent."""
+        if not self.policy.recurrent:
+            return None
+        if state is None:
+            return self.policy.agent_net.initial_state(batch_size)
+        hidden = th.as_tensor(state, dtype=th.float32, device=self.device)
+        return hidden.unsqueeze(0) if hidden.dim() == 2 else hidden  # one env's (n_agents, H)
+
     def predict_uncertainty(self, observation: dict[str, np.ndarray], state: np.ndarray | None = None) -> np.ndarray:
         """Ensemble std of ``Q_tot`` at the greedy joint action, in env reward units.
 
@@ -388,13 +397,7 @@ class QMIX(OffPolicyAlgorithm):
             obs, mask, states = obs.unsqueeze(0), mask.unsqueeze(0), states[None]
         if self.ensemble is None:
             return np.zeros(obs.shape[0], dtype=np.float32)
-        hidden = None
-        if self.policy.recurrent:
-            hidden = (
-                th.as_tensor(state, dtype=th.float32, device=self.device)
-                if state is not None
-                else self.policy.agent_net.initial_state(obs.shape[0])
-            )
+        hidden = self._hidden_from(state, obs.shape[0])
         with th.no_grad():
             q, _ = self.policy.agent_net(obs, hidden)
             return self._uncertainty_from_q(q, mask, states)
@@ -586,18 +589,10 @@ class QMIX(OffPolicyAlgorithm):
         single = obs.dim() == 2
         if single:
             obs, mask = obs.unsqueeze(0), mask.unsqueeze(0)
-        hidden = None
-        if self.policy.recurrent:
-            hidden = (
-                th.as_tensor(state, dtype=th.float32, device=self.device)
-                if state is not None
-                else self.policy.agent_net.initial_state(obs.shape[0])
-            )
-            if hidden.dim() == 2:
-                hidden = hidden.unsqueeze(0)
-            if episode_start is not None:
-                starts = th.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=self.device)
-                hidden = hidden * (~starts).float().view(-1, 1, 1)
+        hidden = self._hidden_from(state, obs.shape[0])
+        if hidden is not None and episode_start is not None:
+            starts = th.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=self.device)
+            hidden = hidden * (~starts).float().view(-1, 1, 1)
         epsilon = 0.0 if deterministic else self.exploration_rate
         self.policy.set_training_mode(False)
         with th.no_grad():

@@ -37,13 +37,45 @@ class AgentNetwork(nn.Module):
         """Width of the hidden state carried between steps (0: none)."""
         return 0
 
+    @property
+    def q_layer(self) -> nn.Linear:
+        """The last layer, features -> utilities (bootstrapped heads replicate it)."""
+        raise NotImplementedError
+
+    def features(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        """Everything before :attr:`q_layer`.
+
+        :param obs: ``(B, n_agents, obs_dim)``.
+        :param hidden: ``(B, n_agents, state_size)`` for recurrent networks.
+        :return: ``(B, n_agents, q_layer.in_features)`` features and the next hidden state.
+        """
+        raise NotImplementedError
+
     def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
         """
         :param obs: ``(B, n_agents, obs_dim)``.
         :param hidden: ``(B, n_agents, state_size)`` for recurrent networks.
         :return: ``q (B, n_agents, n_actions)`` and the next hidden state.
         """
-        raise NotImplementedError
+        feat, hidden = self.features(obs, hidden)
+        return self.q_layer(feat), hidden
+
+    def features_sequence(self, obs: th.Tensor) -> th.Tensor:
+        """:meth:`features` over whole episodes from a zero hidden state.
+
+        :param obs: ``(B, T, n_agents, obs_dim)``.
+        :return: ``(B, T, n_agents, n_features)``.
+        """
+        B, T = obs.shape[:2]
+        if not self.recurrent:
+            feat, _ = self.features(obs.reshape(B * T, self.n_agents, self.obs_dim))  # time folds into the batch
+            return feat.view(B, T, self.n_agents, -1)
+        hidden = self.initial_state(B)
+        feats = []
+        for t in range(T):  # unroll over time; the batch axis stays the batch axis
+            feat, hidden = self.features(obs[:, t], hidden)
+            feats.append(feat)
+        return th.stack(feats, dim=1)
 
     def forward_sequence(self, obs: th.Tensor) -> th.Tensor:
         """Utilities over whole episodes from a zero hidden state.
@@ -51,16 +83,7 @@ class AgentNetwork(nn.Module):
         :param obs: ``(B, T, n_agents, obs_dim)``.
         :return: ``(B, T, n_agents, n_actions)``.
         """
-        B, T = obs.shape[:2]
-        if not self.recurrent:
-            q, _ = self(obs.reshape(B * T, self.n_agents, self.obs_dim))  # time folds into the batch
-            return q.view(B, T, self.n_agents, self.n_actions)
-        hidden = self.initial_state(B)
-        qs = []
-        for t in range(T):  # unroll over time; the batch axis stays the batch axis
-            q, hidden = self(obs[:, t], hidden)
-            qs.append(q)
-        return th.stack(qs, dim=1)
+        return self.q_layer(self.features_sequence(obs))
 
 
 class MlpAgent(AgentNetwork):
@@ -79,8 +102,12 @@ class MlpAgent(AgentNetwork):
             nn.Linear(hidden_dim, n_actions),
         )
 
-    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
-        return self.net(self.with_ids(obs)), hidden
+    @property
+    def q_layer(self) -> nn.Linear:
+        return self.net[-1]  # type: ignore[return-value]
+
+    def features(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+        return self.net[:-1](self.with_ids(obs)), hidden
 
 
 class RnnAgent(AgentNetwork):
@@ -107,7 +134,11 @@ class RnnAgent(AgentNetwork):
     def state_size(self) -> int:
         return self.hidden_dim * (2 if self.rnn_type == "lstm" else 1)
 
-    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+    @property
+    def q_layer(self) -> nn.Linear:
+        return self.fc_out
+
+    def features(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
         B = obs.shape[0]
         if hidden is None:
             hidden = self.initial_state(B)
@@ -119,8 +150,7 @@ class RnnAgent(AgentNetwork):
         else:
             h, c = self.cell(x, (h_in[:, : self.hidden_dim], h_in[:, self.hidden_dim :]))
             new_hidden = th.cat([h, c], dim=-1)
-        q = self.fc_out(h).view(B, self.n_agents, self.n_actions)
-        return q, new_hidden.view(B, self.n_agents, self.state_size)
+        return h.view(B, self.n_agents, self.hidden_dim), new_hidden.view(B, self.n_agents, self.state_size)
 
 
 class EntityAttentionBlock(nn.Module):
@@ -215,12 +245,15 @@ class AttnAgent(AgentNetwork):
             start += count * size
         return th.cat(out, dim=1)
 
-    def forward(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
+    @property
+    def q_layer(self) -> nn.Linear:
+        return self.head[-1]  # type: ignore[return-value]
+
+    def features(self, obs: th.Tensor, hidden: th.Tensor | None = None) -> tuple[th.Tensor, th.Tensor | None]:
         B = obs.shape[0]
         flat = obs.reshape(B * self.n_agents, self.obs_dim)  # each (env, agent) row is its own sequence
         ids = self.id_embed(self.agent_ids).repeat(B, 1).unsqueeze(1)  # (B*N, 1, E)
         x = th.cat([ids, self.tokens(flat)], dim=1)  # (B*N, 1 + n_entities, E)
         for i, block in enumerate(self.encoder):
             x = block(x, first_only=i == len(self.encoder) - 1)
-        q = self.head(x[:, 0]).view(B, self.n_agents, self.n_actions)
-        return q, hidden
+        return self.head[:-1](x[:, 0]).view(B, self.n_agents, -1), hidden

@@ -78,3 +78,33 @@ def test_full_buffer_overwrites_oldest_episode_and_keeps_counts():
     assert sorted(buf.obs[:, 0, 0, 0].tolist()) == [2.0, 3.0, 4.0]
     sample = buf.sample(8)
     assert set(sample.indices.tolist()) <= {0, 1, 2}
+
+
+def one_step_episodes(buf: EpisodeReplayBuffer, values: list[float], expert: list[bool]) -> None:
+    """One finished 1-step episode per value (one env), flagged as the expert's where asked."""
+    for value, flag in zip(values, expert, strict=True):
+        buf.pending_expert = np.array([flag])
+        buf.add(batch([value]), batch([value + 0.5]), np.zeros((1, 2)), np.zeros(1), np.array([True]), [{}])
+
+
+def test_expert_share_draws_that_part_of_every_minibatch_from_expert_episodes():
+    np.random.seed(0)
+    buf = EpisodeReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=1)
+    one_step_episodes(buf, list(range(100)), [v == 7 for v in range(100)])  # 1 expert episode in 100
+    assert buf.sample(20).expert.sum() <= 2, "uniform by default"
+    buf.expert_share = 0.25
+    for _ in range(5):
+        assert buf.sample(20).expert.sum() >= 5
+
+
+def test_protected_expert_episodes_survive_the_fifo_up_to_their_share():
+    buf = EpisodeReplayBuffer(10, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=1)
+    buf.protected_fraction = 0.3
+    one_step_episodes(buf, [0, 1, 2, 3, 4, 5, 6, 7, 8, 9], [True, True, False, False, True, True] + [False] * 4)
+    one_step_episodes(buf, [10, 11, 12, 13, 14, 15], [False] * 6)  # 6 more episodes into a full buffer
+    kept = set(buf.obs[buf.complete, 0, 0, 0].astype(int).tolist())
+    # 4 expert episodes exceed the 3 slots they may hold: the oldest goes, the other three stay.
+    assert {1, 4, 5} <= kept and 0 not in kept and len(kept) == 10
+    unprotected = EpisodeReplayBuffer(10, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=1)
+    one_step_episodes(unprotected, list(range(16)), [v in (0, 1, 4, 5) for v in range(16)])
+    assert not {0, 1, 4, 5} & set(unprotected.obs[unprotected.complete, 0, 0, 0].astype(int).tolist())

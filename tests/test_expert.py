@@ -269,32 +269,112 @@ def test_plan_horizon_keeps_an_env_with_the_expert_and_ends_with_the_episode():
     assert not drive(model, np.zeros(2)).any(), "plans do not outlive their episode"
 
 
-class PlanPlanner:
-    """Gives whole plans: step t of each plan is action (t % 5) for all agents."""
+def test_gated_budget_is_a_rate_from_the_end_of_warmup_not_banked_during_it():
+    # Measured before the fix: 0.278 of the steps after warm-up went to the expert against a cap of 0.25,
+    # because the budget counted the warm-up's steps too and was spent in a burst when it ended.
+    model = qmix(ensemble_size=2, n_envs=8)
+    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=0.25))
+    model.learning_starts = 400
+    for _ in range(50):  # warm-up: 400 env steps, no queries
+        drive(model, np.ones(8))
+        model.num_timesteps += 8
+    assert cb.n_queries == 0
+    steps_at_end = cb.n_steps
+    flags = []
+    for _ in range(40):
+        flags.append(drive(model, np.ones(8)))
+        model.num_timesteps += 8
+        assert cb.n_gated_queries <= 0.25 * (cb.n_steps - steps_at_end), "no burst right after warm-up"
+    assert np.mean(flags[:1]) <= 0.25 and np.mean(flags) == pytest.approx(0.25, abs=0.03)
 
-    def __init__(self) -> None:
-        self.plan_calls = 0
 
-    def predict(self, observation, state=None, episode_start=None, deterministic=True):
-        raise AssertionError("open-loop plans must not re-ask the planner")
-
-    def predict_plan(self, observation, horizon):
-        self.plan_calls += 1
-        steps = np.arange(horizon) % 5
-        return np.broadcast_to(steps[None, :, None], (len(observation["obs"]), horizon, 2)).copy()
-
-
-def test_open_loop_plans_are_followed_without_asking_again():
+def test_n_plans_counts_only_started_plans():
     model = qmix(ensemble_size=2, n_envs=2)
-    planner = PlanPlanner()
+    cb = attached(
+        model, ExpertExplorationCallback(RaisingPlanner(), uncertainty_threshold=1.0, max_query_fraction=1.0, warmup_steps=0)
+    )
+    with pytest.warns(RuntimeWarning):
+        drive(model, np.array([5.0, 0.0]))
+    assert cb.n_queries == 1 and cb.n_failures == 1 and cb.n_plans == 0
+    ok = attached(
+        qmix(ensemble_size=2, n_envs=2),
+        ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=1.0, warmup_steps=0, max_query_fraction=1.0),
+    )
+    drive(ok.model, np.array([5.0, 5.0]))
+    assert ok.n_plans == 2
+
+
+def test_warmup_episodes_are_played_by_the_expert_in_the_given_fraction():
+    model = qmix(ensemble_size=2, n_envs=8, learning_starts=10**9)
+    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), warmup_expert_fraction=1.0))
+    assert all(drive(model, np.zeros(8)).all() for _ in range(5)), "every warm-up step of every env"
+    assert cb.n_warmup_queries == 40 and cb.n_gated_queries == 0
+    half = attached(
+        qmix(ensemble_size=2, n_envs=64, learning_starts=10**9),
+        ExpertExplorationCallback(ConstPlanner(), warmup_expert_fraction=0.5),
+    )
+    first = drive(half.model, np.zeros(64))
+    assert 16 < first.sum() < 48
+    np.testing.assert_array_equal(drive(half.model, np.zeros(64)), first)  # drawn per episode, not per step
+    half.update_locals({"dones": np.ones(64, dtype=bool)})
+    half.on_step()
+    assert not np.array_equal(drive(half.model, np.zeros(64)), first), "a new episode draws again"
+
+
+def test_jump_start_hands_the_first_steps_to_the_expert_and_shrinks():
+    model = qmix(ensemble_size=2, n_envs=256)
     cb = attached(
         model,
-        ExpertExplorationCallback(planner, uncertainty_threshold=1.0, max_query_fraction=1.0, warmup_steps=0, plan_horizon=3),
+        ExpertExplorationCallback(
+            ConstPlanner(), warmup_steps=0, jump_start_steps=6, jump_start_fraction=0.5, max_query_fraction=0.0
+        ),
     )
-    obs = model.env.reset()
-    model._last_obs = obs
-    executed = [model.expert_hook(obs, np.full((2, 2), 4), np.array([5.0, 0.0]))[0][0, 0] for _ in range(3)]
-    assert executed == [0, 1, 2] and planner.plan_calls == 1 and cb.n_plans == 1 and cb.n_queries == 3
+    flags = np.array([drive(model, np.zeros(256)) for _ in range(10)])  # (steps, envs)
+    prefix = flags.sum(axis=0)
+    # each env's expert steps are one prefix of length h ~ U{0..6}
+    assert all(flags[:h, e].all() and not flags[h:, e].any() for e, h in enumerate(prefix))
+    assert prefix.max() == 6 and prefix.min() == 0 and 2.0 < prefix.mean() < 4.0
+    assert cb.n_jump_start_queries == flags.sum() and cb.n_gated_queries == 0
+    model._current_progress_remaining = 0.5  # half way: h_max has fallen to 0
+    cb.update_locals({"dones": np.ones(256, dtype=bool)})
+    cb.on_step()
+    assert not drive(model, np.zeros(256)).any()
+
+
+def test_max_queries_and_max_planner_seconds_cap_every_query():
+    model = qmix(ensemble_size=2, n_envs=4)
+    cb = attached(
+        model,
+        ExpertExplorationCallback(
+            ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0, max_queries=10
+        ),
+    )
+    for _ in range(10):
+        drive(model, np.ones(4))
+    assert cb.n_queries == 10
+    planner = SlowPlanner()  # 0.05 s a call
+    slow = attached(
+        qmix(ensemble_size=2, n_envs=4),
+        ExpertExplorationCallback(
+            planner, uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=0, max_planner_seconds=0.04
+        ),
+    )
+    for _ in range(10):
+        drive(slow.model, np.ones(4))
+    assert planner.calls == 1 and slow.n_queries == 4 and slow.planner_seconds >= 0.04
+
+
+def test_margin_weight_follows_its_schedule_and_is_restored():
+    model = qmix(ensemble_size=2, n_envs=2, expert_margin=0.0)
+    cb = ExpertExplorationCallback(ConstPlanner(), expert_margin=lambda progress: 2.0 * progress, expert_margin_gap=0.5)
+    attached(model, cb)
+    assert model.expert_margin == pytest.approx(2.0) and model.expert_margin_gap == 0.5
+    model._current_progress_remaining = 0.25
+    cb.update_locals({"dones": np.zeros(2, dtype=bool)})
+    cb.on_step()
+    assert model.expert_margin == pytest.approx(0.5)
+    cb.on_training_end()
+    assert model.expert_margin == 0.0 and model.expert_margin_gap == 0.8
 
 
 # ---------------------------------------------------------------------- failures

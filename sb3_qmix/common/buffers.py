@@ -90,6 +90,11 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.n_bootstrap = int(n_bootstrap)
         self.bootstrap = np.ones((E, n_bootstrap), dtype=np.float32) if n_bootstrap else None
         self._bootstrap_rng = np.random.default_rng(bootstrap_seed)
+        self.has_expert = np.zeros(E, dtype=bool)  # the slot's episode holds an expert step
+        # Demonstration handling (DQfD): a share of every minibatch from expert episodes, and slots of
+        # expert episodes kept from being overwritten while they hold at most protected_fraction of the buffer.
+        self.expert_share = 0.0
+        self.protected_fraction = 0.0
         self.complete = np.zeros(E, dtype=bool)  # only finished slots are sampled
         self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
         self._step = np.zeros(n_envs, dtype=np.int64)
@@ -97,12 +102,37 @@ class EpisodeReplayBuffer(ReplayBuffer):
         # Set by the expert hook before `add`: which envs' actions came from an expert.
         self.pending_expert: np.ndarray | None = None
 
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        # Buffers pickled before demonstrations were tracked: no expert slot known, no share, no protection.
+        self.__dict__.update(state)
+        if "has_expert" not in state:
+            self.has_expert = self.expert.any(axis=1) & self.complete
+            self.expert_share, self.protected_fraction = 0.0, 0.0
+
     # ----------------------------------------------------------------- writing
-    def _open_slot(self, env: int) -> int:
+    def _advance(self) -> int:
         slot = self.pos
         self.pos = (self.pos + 1) % self.n_episodes
         if self.pos == 0:
             self.full = True
+        return slot
+
+    def _next_free_slot(self) -> int:
+        """The FIFO slot, stepping over protected expert episodes (at most one lap)."""
+        slot = self._advance()
+        protected = getattr(self, "protected_fraction", 0.0)
+        if protected > 0.0:
+            held = self.complete & self.has_expert
+            cap = protected * self.n_episodes
+            for _ in range(self.n_episodes - 1):
+                if not held[slot] or held.sum() > cap:
+                    break
+                slot = self._advance()
+        return slot
+
+    def _open_slot(self, env: int) -> int:
+        slot = self._next_free_slot()
+        self.has_expert[slot] = False
         if self.complete[slot]:
             self._n_transitions -= int(self.lengths[slot])
         self.complete[slot] = False
@@ -110,7 +140,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         if self.bootstrap is not None:
             # Poisson(1) counts: the online version of resampling with replacement (Oza & Russell 2001).
             self.bootstrap[slot] = self._bootstrap_rng.poisson(1.0, self.n_bootstrap)
-        # A slot still being written by another env is never reused: that env restarts elsewhere.
+        # A slot still being written by another env is taken over: that env restarts elsewhere.
         for other in np.flatnonzero(self._slot == slot):
             self._slot[other] = -1
         self._slot[env] = slot
@@ -153,6 +183,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.rewards[slots, t] = np.asarray(reward).reshape(self.n_envs)
         self.terminated[slots, t] = done & ~timeout
         self.expert[slots, t] = expert
+        self.has_expert[slots[expert]] = True
         self._write_obs(slots, t + 1, next_obs, np.arange(self.n_envs))
         self._step = t + 1
         self.lengths[slots] = t + 1
@@ -192,6 +223,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
         """Sample ``batch_size`` finished episodes uniformly (with replacement if fewer are held).
 
+        With ``expert_share > 0``, ``round(expert_share * batch_size)`` of them are drawn from the
+        finished episodes that hold expert steps (while there are any), the rest from all.
+
         :param batch_size: number of episodes.
         :param env: unused (VecNormalize is not supported for Dict team observations).
         :return: the padded batch, cut to its longest episode.
@@ -199,9 +233,17 @@ class EpisodeReplayBuffer(ReplayBuffer):
         candidates = np.flatnonzero(self.complete)
         if candidates.size == 0:
             raise RuntimeError("The replay buffer holds no finished episode yet. Fix: raise learning_starts.")
-        replace = candidates.size < batch_size
-        indices = np.random.choice(candidates, size=batch_size, replace=replace)
-        return self._get_samples(indices)
+        n_expert = 0
+        if getattr(self, "expert_share", 0.0) > 0.0:
+            demos = np.flatnonzero(self.complete & self.has_expert)
+            if demos.size:
+                n_expert = int(round(self.expert_share * batch_size))
+        parts = []
+        if n_expert:
+            parts.append(np.random.choice(demos, size=n_expert, replace=demos.size < n_expert))
+        rest = batch_size - n_expert
+        parts.append(np.random.choice(candidates, size=rest, replace=candidates.size < rest))
+        return self._get_samples(np.concatenate(parts))
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
         T = int(self.lengths[batch_inds].max())
@@ -224,6 +266,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         """Empty the buffer."""
         super().reset()
         self.complete[:] = False
+        self.has_expert[:] = False
         self.lengths[:] = 0
         self._slot[:] = -1
         self._step[:] = 0

@@ -6,6 +6,7 @@ import concurrent.futures
 import json
 import math
 import os
+import time
 import warnings
 from collections.abc import Callable
 from typing import Any, TextIO
@@ -20,60 +21,88 @@ MIN_ADAPTIVE_SAMPLES = 100  # uncertainties seen before an adaptive threshold is
 
 
 class ExpertExplorationCallback(BaseCallback):
-    """Hand the joint action of uncertain envs to an expert planner while QMIX learns.
+    """Let an expert planner act while QMIX learns: where the ensemble is unsure, and by schedule.
 
-    At every acting step QMIX computes, per env, the std over its mixer ensemble of ``Q_tot`` at
-    the greedy joint action (``QMIX(..., ensemble_size=K)``, ``K >= 2``). Where it exceeds the
-    threshold, the planner chooses the joint action instead of the agents; the transition is
-    stored with ``replay_buffer.expert = 1``, and an optional large-margin loss (``expert_margin``)
-    teaches the agents the expert's actions. The callback installs QMIX's ``expert_hook`` when
-    training starts and removes it when training ends; evaluation (``model.predict``, e.g. in an
-    ``EvalCallback``) never asks the expert.
+    At every acting step QMIX computes, per env, the std over its ensemble (``QMIX(...,
+    ensemble_size=K)``, ``K >= 2``) of ``Q_tot`` at the greedy joint action. The callback then
+    hands envs to the planner in three ways, each optional:
 
-    Counting: a *query* is one env step handed to the expert (``n_queries``; failed ones included),
-    ``n_expert_steps`` the successful ones (the expert-flagged transitions in the buffer),
-    ``n_plans`` the queries that started a new plan, ``n_failures`` the failed ones. All count over
-    every step this callback has seen (``n_steps``), warm-up included.
+    - **warm-up** (``warmup_expert_fraction``): while the model's ``num_timesteps`` is below
+      ``warmup_steps``, that fraction of the episodes is played by the expert instead of by
+      uniformly random actions (drawn per episode, so demonstrations are whole episodes);
+    - **jump start** (``jump_start_steps``, JSRL, Uchendu et al. 2022): after warm-up the expert
+      plays the first ``h`` steps of each episode, ``h`` drawn per episode from
+      ``0 .. h_max`` where ``h_max`` falls linearly from ``jump_start_steps`` to 0 over the first
+      ``jump_start_fraction`` of training, so the learner takes over from ever earlier states;
+    - **the uncertainty gate**: where an env's uncertainty exceeds the threshold, the planner
+      chooses its joint action (``plan_horizon`` steps in a row).
+
+    Transitions the expert chose are stored with ``replay_buffer.expert = 1``. While the callback
+    trains, QMIX can add DQfD's large-margin loss on them (``expert_margin``, a weight or a
+    schedule) and draw a fixed share of every minibatch from episodes that hold expert steps
+    (``expert_batch_share``), whose slots are kept from being overwritten up to
+    ``protected_fraction`` of the buffer (Hester et al. 2018). The callback installs QMIX's
+    ``expert_hook`` when training starts and removes it (and its settings) when training ends;
+    evaluation (``model.predict``, e.g. in an ``EvalCallback``) never asks the expert.
+
+    Budgets: ``max_query_fraction`` caps the *gated* queries as a rate counted from the end of
+    warm-up (nothing banked during warm-up is spent later); ``max_queries`` and
+    ``max_planner_seconds`` cap every query (warm-up and jump start included) by count and by the
+    planner's wall time, for costly experts such as an LLM.
+
+    Counting: a *query* is one env step handed to the expert (``n_queries``, failed ones
+    included; ``n_gated_queries``, ``n_warmup_queries`` and ``n_jump_start_queries`` split it by
+    cause), ``n_expert_steps`` the successful ones, ``n_plans`` the gated plans that started (a
+    failed first step starts none), ``n_failures`` the failed queries, ``planner_seconds`` the
+    planner's wall time. Rates are over every step this callback has seen (``n_steps``).
 
     :param planner: a :class:`~sb3_qmix.planners.BasePlanner` or any object whose
         ``predict(observation) -> (actions, state)`` takes the adapter's Dict observation batched over
-        envs, or a callable ``observation -> actions``. If it also has
-        ``predict_plan(observation, horizon) -> (n_envs, horizon, n_agents)`` and ``plan_horizon > 1``,
-        each plan is asked for once and then followed open loop.
+        envs, or a callable ``observation -> actions``.
     :param uncertainty_threshold: ``"adaptive"`` (default): a running ``1 - p`` quantile of the
-        uncertainties, with ``p`` chosen so that about ``target_query_rate`` of the steps go to the
-        expert whatever the scale of the Q values; or an absolute float in env reward units (an
-        absolute 1 on Q values in the hundreds asks the expert at every step: the paper's bug).
-        The running quantile starts at the quantile of the last ``window`` uncertainties seen when
-        warm-up ends and then follows the Robbins-Monro update ``log t += adapt_rate * (1[u > t] - p)``
-        per free env and step: a window quantile lags behind uncertainties that grow or shrink as
-        the ensemble trains (measured: 2.6-3.8x the target rate), the update stays within ~10% of it.
-    :param target_query_rate: fraction of env steps the adaptive threshold aims to hand to the expert.
-    :param max_query_fraction: hard budget: ``n_queries <= max_query_fraction * n_steps`` at every step;
-        the most uncertain envs go first, plans already running before them.
-    :param warmup_steps: no queries before the model's ``num_timesteps`` reaches this (``None``: the
-        model's ``learning_starts``, while the ensemble has not been trained).
-    :param query_schedule: optional decay: a function of SB3's progress remaining (1 -> 0) giving the
-        probability in [0, 1] that an eligible new query is made (e.g.
-        ``stable_baselines3.common.utils.LinearSchedule(1.0, 0.0, 1.0)`` fades the expert out).
-    :param plan_horizon: steps an env stays with the expert once it is handed over, without a new
-        uncertainty check (per env; a plan ends early at the episode's end or on a failure).
+        uncertainties, with ``p`` chosen so that about ``target_query_rate`` of the free env steps
+        go to the expert whatever the scale of the Q values; or an absolute float in env reward
+        units (an absolute 1 on Q values in the hundreds asks the expert at every step: the paper's
+        bug). The running quantile starts at the quantile of the last ``window`` uncertainties seen
+        when warm-up ends and then follows the Robbins-Monro update
+        ``log t += adapt_rate * (1[u > t] - p)`` per free env and step, which tracks uncertainties
+        that grow or shrink as the ensemble trains (a fixed window quantile lags behind them).
+    :param target_query_rate: fraction of free env steps the adaptive threshold aims to hand to the expert.
+    :param max_query_fraction: hard budget of gated queries, counted from the end of warm-up:
+        ``n_gated_queries <= max_query_fraction * (steps since warm-up)`` at every step; the most
+        uncertain envs go first, plans already running before them.
+    :param max_queries: cap on all queries (``None``: none).
+    :param max_planner_seconds: cap on the planner's total wall time in seconds (``None``: none).
+    :param warmup_steps: no gated queries before the model's ``num_timesteps`` reaches this
+        (``None``: the model's ``learning_starts``, while the ensemble has not been trained).
+    :param warmup_expert_fraction: fraction of the warm-up's episodes played by the expert (0: all
+        random, as QMIX alone; 1: all expert).
+    :param jump_start_steps: JSRL's largest expert prefix ``h_max`` in env steps (0: off).
+    :param jump_start_fraction: fraction of training over which ``h_max`` falls to 0.
+    :param query_schedule: optional decay of the gate: a function of SB3's progress remaining
+        (1 -> 0) giving the probability in [0, 1] that an eligible new gated query is made.
+    :param plan_horizon: steps an env stays with the expert once the gate hands it over, without
+        a new uncertainty check (per env; it ends early at the episode's end or on a failure).
     :param expert_margin: weight ``lambda`` of QMIX's large-margin loss on expert steps while this
-        callback trains (``None``: keep the model's ``expert_margin``, 0 = off by default).
-    :param margin: the margin ``l(a_E, a)`` of that loss (DQfD: 0.8).
+        callback trains: a float, or a function of SB3's progress remaining (1 -> 0), e.g.
+        ``LinearSchedule(1.0, 0.0, 0.5)`` to anneal it (``None``: keep the model's ``expert_margin``).
+    :param expert_margin_gap: the margin ``l(a_E, a)`` of that loss (DQfD: 0.8), as ``QMIX(expert_margin_gap=)``.
+    :param expert_batch_share: fraction of every minibatch drawn from episodes that hold expert
+        steps (``None``: none reserved, episodes drawn uniformly).
+    :param protected_fraction: share of the buffer's slots that episodes with expert steps may hold
+        without being overwritten (0: a plain FIFO).
     :param planner_timeout: seconds a planner call may take (``None``: no limit). A call that takes
         longer counts as a failure; it runs on in a worker thread, and while it does the expert is
         treated as unavailable (failures) rather than queued.
     :param window: number of recent per-env uncertainties the adaptive threshold starts from.
-    :param adapt_rate: step size of the adaptive threshold's update, in log units (0.1: the threshold
-        rises by ~10% per crossing; 0.05 measured ~20% over the target rate while uncertainties grew 13x).
+    :param adapt_rate: step size of the adaptive threshold's update, in log units.
     :param record: keep every successful expert step in ``expert_transitions`` (a list of dicts with
         ``obs``, ``state``, ``action_mask``, ``actions``, ``timestep``).
     :param record_path: append every successful expert step to this JSONL file, one object per line
         with ``obs``, ``action_mask``, ``actions`` (lists) and ``timestep``.
     :param recorder: called as ``recorder(obs_env_slice, actions)`` for every successful expert step
         (see :meth:`on_expert_step`), e.g. to build a fine-tuning dataset.
-    :param seed: seed of the ``query_schedule`` draws (``None``: the model's seed).
+    :param seed: seed of the callback's draws (schedule, warm-up, jump start; ``None``: the model's seed).
     :param verbose: 1 prints a summary when training ends.
     """
 
@@ -83,11 +112,18 @@ class ExpertExplorationCallback(BaseCallback):
         uncertainty_threshold: float | str = "adaptive",
         target_query_rate: float = 0.1,
         max_query_fraction: float = 0.25,
+        max_queries: int | None = None,
+        max_planner_seconds: float | None = None,
         warmup_steps: int | None = None,
+        warmup_expert_fraction: float = 0.0,
+        jump_start_steps: int = 0,
+        jump_start_fraction: float = 0.5,
         query_schedule: Callable[[float], float] | None = None,
         plan_horizon: int = 1,
-        expert_margin: float | None = None,
-        margin: float = 0.8,
+        expert_margin: float | Callable[[float], float] | None = None,
+        expert_margin_gap: float = 0.8,
+        expert_batch_share: float | None = None,
+        protected_fraction: float = 0.0,
         planner_timeout: float | None = None,
         window: int = 2_000,
         adapt_rate: float = 0.1,
@@ -108,16 +144,25 @@ class ExpertExplorationCallback(BaseCallback):
                 raise ValueError(f"uncertainty_threshold must be 'adaptive' or a number, got {uncertainty_threshold!r}.")
         elif not (isinstance(uncertainty_threshold, (int, float)) and uncertainty_threshold >= 0):
             raise ValueError(f"uncertainty_threshold must be 'adaptive' or a number >= 0, got {uncertainty_threshold!r}.")
-        if not 0.0 < target_query_rate <= 1.0:
-            raise ValueError(f"target_query_rate must be in (0, 1], got {target_query_rate}.")
-        if not 0.0 <= max_query_fraction <= 1.0:
-            raise ValueError(f"max_query_fraction must be in [0, 1], got {max_query_fraction}.")
+        _check_fraction("target_query_rate", target_query_rate, open_low=True)
+        _check_fraction("max_query_fraction", max_query_fraction)
+        _check_fraction("warmup_expert_fraction", warmup_expert_fraction)
+        _check_fraction("jump_start_fraction", jump_start_fraction, open_low=True)
+        _check_fraction("protected_fraction", protected_fraction)
+        if expert_batch_share is not None:
+            _check_fraction("expert_batch_share", expert_batch_share)
+        if max_queries is not None and (int(max_queries) != max_queries or max_queries < 0):
+            raise ValueError(f"max_queries must be an integer >= 0 or None, got {max_queries}.")
+        if max_planner_seconds is not None and max_planner_seconds < 0:
+            raise ValueError(f"max_planner_seconds must be >= 0 or None, got {max_planner_seconds}.")
         if int(plan_horizon) != plan_horizon or plan_horizon < 1:
             raise ValueError(f"plan_horizon must be an integer >= 1, got {plan_horizon}.")
+        if int(jump_start_steps) != jump_start_steps or jump_start_steps < 0:
+            raise ValueError(f"jump_start_steps must be an integer >= 0, got {jump_start_steps}.")
         if warmup_steps is not None and warmup_steps < 0:
             raise ValueError(f"warmup_steps must be >= 0 or None, got {warmup_steps}.")
-        if (expert_margin is not None and expert_margin < 0) or margin < 0:
-            raise ValueError(f"expert_margin and margin must be >= 0, got {expert_margin}, {margin}.")
+        if (isinstance(expert_margin, (int, float)) and expert_margin < 0) or expert_margin_gap < 0:
+            raise ValueError(f"expert_margin and expert_margin_gap must be >= 0, got {expert_margin}, {expert_margin_gap}.")
         if planner_timeout is not None and planner_timeout <= 0:
             raise ValueError(f"planner_timeout must be > 0 seconds or None, got {planner_timeout}.")
         if window < 10:
@@ -128,11 +173,18 @@ class ExpertExplorationCallback(BaseCallback):
         self.uncertainty_threshold = uncertainty_threshold
         self.target_query_rate = float(target_query_rate)
         self.max_query_fraction = float(max_query_fraction)
+        self.max_queries = None if max_queries is None else int(max_queries)
+        self.max_planner_seconds = max_planner_seconds
         self.warmup_steps = warmup_steps
+        self.warmup_expert_fraction = float(warmup_expert_fraction)
+        self.jump_start_steps = int(jump_start_steps)
+        self.jump_start_fraction = float(jump_start_fraction)
         self.query_schedule = query_schedule
         self.plan_horizon = int(plan_horizon)
         self.expert_margin = expert_margin
-        self.margin = float(margin)
+        self.expert_margin_gap = float(expert_margin_gap)
+        self.expert_batch_share = expert_batch_share
+        self.protected_fraction = float(protected_fraction)
         self.planner_timeout = planner_timeout
         self.window = int(window)
         self.adapt_rate = float(adapt_rate)
@@ -143,19 +195,26 @@ class ExpertExplorationCallback(BaseCallback):
 
         self.n_steps = 0
         self.n_queries = 0
+        self.n_gated_queries = 0
+        self.n_warmup_queries = 0
+        self.n_jump_start_queries = 0
         self.n_expert_steps = 0
         self.n_plans = 0
         self.n_failures = 0
+        self.planner_seconds = 0.0
         self.threshold = math.inf
         self.expert_transitions: list[dict[str, Any]] = []
         self._recent = np.zeros(self.window, dtype=np.float64)  # ring buffer of uncertainties
         self._n_recent = 0
         self._log_threshold: float | None = None  # adaptive threshold, once initialised
-        self._plan_left: np.ndarray | None = None  # (n_envs,) expert steps still promised after this one
-        self._plans: dict[int, np.ndarray] = {}  # env -> open-loop plan (H, n_agents), predict_plan only
-        self._plan_step: np.ndarray | None = None  # (n_envs,) index into the env's open-loop plan
+        # (n_steps, n_gated_queries) when warm-up ended: the gated budget is a rate from there.
+        self._budget_origin: tuple[int, int] | None = None
+        self._plan_left: np.ndarray | None = None  # (n_envs,) gated expert steps still promised after this one
+        self._episode_step: np.ndarray | None = None  # (n_envs,) steps into the current episode
+        self._jump_h: np.ndarray | None = None  # (n_envs,) this episode's jump-start prefix
+        self._warmup_expert: np.ndarray | None = None  # (n_envs,) this warm-up episode is the expert's
         self._warned = False
-        self._saved_margin: tuple[float, float] | None = None
+        self._saved: dict[str, Any] | None = None  # model settings to restore at training end
         self._record_file: TextIO | None = None
         self._executor: concurrent.futures.ThreadPoolExecutor | None = None
         self._running: concurrent.futures.Future[Any] | None = None
@@ -170,7 +229,7 @@ class ExpertExplorationCallback(BaseCallback):
             )
         if getattr(model, "ensemble", None) is None:
             raise ValueError(
-                "ExpertExplorationCallback needs the model's uncertainty, which comes from a mixer ensemble. "
+                "ExpertExplorationCallback needs the model's uncertainty, which comes from an ensemble. "
                 "Fix: build the model with QMIX(..., ensemble_size=5) (any size >= 2)."
             )
         if model.expert_hook is not None and model.expert_hook != self._expert_hook:
@@ -179,15 +238,21 @@ class ExpertExplorationCallback(BaseCallback):
                 "Fix: use one ExpertExplorationCallback per learn() call."
             )
         model.expert_hook = self._expert_hook
-        self._saved_margin = (model.expert_margin, model.expert_margin_gap)
-        if self.expert_margin is not None:
-            model.expert_margin, model.expert_margin_gap = self.expert_margin, self.margin
+        buffer = model.replay_buffer
+        self._saved = dict(
+            expert_margin=model.expert_margin,
+            expert_margin_gap=model.expert_margin_gap,
+            expert_share=getattr(buffer, "expert_share", 0.0),
+            protected_fraction=getattr(buffer, "protected_fraction", 0.0),
+        )
+        model.expert_margin_gap = self.expert_margin_gap
+        self._set_margin()
+        if self.expert_batch_share is not None:
+            buffer.expert_share = self.expert_batch_share
+        buffer.protected_fraction = self.protected_fraction
         if self.seed is None and model.seed is not None:
             self._rng = np.random.default_rng(model.seed)
-        n_envs = model.n_envs
-        self._plan_left = np.zeros(n_envs, dtype=np.int64)
-        self._plan_step = np.zeros(n_envs, dtype=np.int64)
-        self._plans = {}
+        self._reset_envs(model.n_envs)
         if self.planner_timeout is not None:
             self._executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="expert-planner")
         if self.record_path is not None:
@@ -196,14 +261,13 @@ class ExpertExplorationCallback(BaseCallback):
     def _on_step(self) -> bool:
         dones = self.locals.get("dones")
         if dones is not None and self._plan_left is not None:
-            ended = np.flatnonzero(np.asarray(dones, dtype=bool))
-            self._plan_left[ended] = 0  # a plan never outlives its episode
-            for env in ended:
-                self._plans.pop(int(env), None)
+            self._new_episodes(np.flatnonzero(np.asarray(dones, dtype=bool)))
+        self._set_margin()
         self.logger.record("expert/query_rate", self.query_rate)
         self.logger.record("expert/n_queries", self.n_queries)
         self.logger.record("expert/n_expert_steps", self.n_expert_steps)
         self.logger.record("expert/failures", self.n_failures)
+        self.logger.record("expert/planner_seconds", self.planner_seconds)
         if math.isfinite(self.threshold):
             self.logger.record("expert/threshold", self.threshold)
         return True
@@ -212,9 +276,11 @@ class ExpertExplorationCallback(BaseCallback):
         model: Any = self.model
         if model.expert_hook == self._expert_hook:
             model.expert_hook = None
-        if self._saved_margin is not None:
-            model.expert_margin, model.expert_margin_gap = self._saved_margin
-            self._saved_margin = None
+        if self._saved is not None:
+            model.expert_margin, model.expert_margin_gap = self._saved["expert_margin"], self._saved["expert_margin_gap"]
+            model.replay_buffer.expert_share = self._saved["expert_share"]
+            model.replay_buffer.protected_fraction = self._saved["protected_fraction"]
+            self._saved = None
         model.replay_buffer.pending_expert = None  # a step cut short by another callback is never stored
         if self._record_file is not None:
             self._record_file.close()
@@ -225,7 +291,9 @@ class ExpertExplorationCallback(BaseCallback):
         if self.verbose >= 1:
             print(
                 f"ExpertExplorationCallback: {self.n_queries} queries in {self.n_steps} env steps "
-                f"(rate {self.query_rate:.3f}), {self.n_plans} plans, {self.n_failures} failures"
+                f"(rate {self.query_rate:.3f}: {self.n_warmup_queries} warm-up, {self.n_jump_start_queries} jump start, "
+                f"{self.n_gated_queries} gated in {self.n_plans} plans), {self.n_failures} failures, "
+                f"{self.planner_seconds:.1f} s in the planner"
             )
 
     # ------------------------------------------------------------------ public
@@ -234,18 +302,28 @@ class ExpertExplorationCallback(BaseCallback):
         """Fraction of the env steps seen so far that were handed to the expert."""
         return self.n_queries / self.n_steps if self.n_steps else 0.0
 
+    COUNTERS = (
+        "n_steps",
+        "n_queries",
+        "n_gated_queries",
+        "n_warmup_queries",
+        "n_jump_start_queries",
+        "n_expert_steps",
+        "n_plans",
+        "n_failures",
+    )
+
     def state_dict(self) -> dict[str, Any]:
         """What a resumed run needs to go on where this one stopped (JSON-serialisable).
 
-        :return: the counters and the adaptive threshold's state (its log value and the recent
-            uncertainties it started from); open plans are not kept, since the envs restart.
+        :return: the counters, the planner time, the gated budget's origin and the adaptive
+            threshold's state (its log value and the recent uncertainties it started from); open
+            plans and episode prefixes are not kept, since the envs restart.
         """
         return {
-            "n_steps": int(self.n_steps),
-            "n_queries": int(self.n_queries),
-            "n_expert_steps": int(self.n_expert_steps),
-            "n_plans": int(self.n_plans),
-            "n_failures": int(self.n_failures),
+            **{key: int(getattr(self, key)) for key in self.COUNTERS},
+            "planner_seconds": float(self.planner_seconds),
+            "budget_origin": None if self._budget_origin is None else list(self._budget_origin),
             "log_threshold": self._log_threshold,
             "recent": self._recent[: min(self._n_recent, self.window)].tolist(),
             "n_recent": int(self._n_recent),
@@ -256,9 +334,14 @@ class ExpertExplorationCallback(BaseCallback):
 
         :param state: a :meth:`state_dict`; missing keys keep their current values.
         """
-        for key in ("n_steps", "n_queries", "n_expert_steps", "n_plans", "n_failures"):
+        for key in self.COUNTERS:
             if key in state:
                 setattr(self, key, int(state[key]))
+        if "planner_seconds" in state:
+            self.planner_seconds = float(state["planner_seconds"])
+        if state.get("budget_origin") is not None:
+            steps, gated = state["budget_origin"]
+            self._budget_origin = (int(steps), int(gated))
         if "log_threshold" in state:
             self._log_threshold = None if state["log_threshold"] is None else float(state["log_threshold"])
         if "recent" in state:
@@ -301,65 +384,132 @@ class ExpertExplorationCallback(BaseCallback):
         """
         n_envs = actions.shape[0]
         if self._plan_left is None or self._plan_left.shape[0] != n_envs:
-            self._plan_left = np.zeros(n_envs, dtype=np.int64)
-            self._plan_step = np.zeros(n_envs, dtype=np.int64)
-            self._plans = {}
-        assert self._plan_step is not None
+            self._reset_envs(n_envs)
+        assert self._plan_left is not None and self._episode_step is not None and self._jump_h is not None
+        assert self._warmup_expert is not None
         self.n_steps += n_envs
         uncertainty = np.asarray(uncertainty, dtype=np.float64)
-        used = np.zeros(n_envs, dtype=bool)
         model: Any = self.model
         warmup = model.learning_starts if self.warmup_steps is None else self.warmup_steps
-        if model.num_timesteps >= warmup:  # (not before: the adaptive threshold starts from the last window)
+        empty = np.zeros(0, dtype=np.int64)
+        continuing, new = empty, empty
+        if model.num_timesteps < warmup:
+            self._remember(uncertainty)  # (the adaptive threshold starts from the last window)
+            forced = np.flatnonzero(self._warmup_expert)
+            warming = True
+        else:
+            warming = False
+            forced = np.flatnonzero(self._episode_step < self._jump_h)
             self.threshold = self._current_threshold()
-        if model.num_timesteps < warmup or not math.isfinite(self.threshold):
-            self._remember(uncertainty)
-            return actions, used
+            if not math.isfinite(self.threshold):
+                self._remember(uncertainty)  # an adaptive threshold still needs samples to start from
+            else:
+                if self._budget_origin is None:  # the gate opens: its budget accrues from here
+                    self._budget_origin = (self.n_steps - n_envs, self.n_gated_queries)
+                continuing, new = self._gated(uncertainty, forced)
+        self._episode_step += 1
+        forced, continuing, new = self._within_total_budget(forced, continuing, new)
+        executed, used = actions.copy(), np.zeros(n_envs, dtype=bool)
+        chosen = np.concatenate([forced, continuing, new])
+        if chosen.size == 0:
+            return executed, used
 
-        # Envs already following a plan stay with the expert, without a new uncertainty check.
-        continuing = np.flatnonzero(self._plan_left > 0)
-        free = self._plan_left == 0
-        crossed = free & (uncertainty > self.threshold)
-        self._adapt(int(crossed.sum()), int(free.sum()))
-        eligible = crossed.copy()
-        if self.query_schedule is not None and eligible.any():
-            keep = float(np.clip(self.query_schedule(model._current_progress_remaining), 0.0, 1.0))
-            eligible &= self._rng.random(n_envs) < keep
-        new = np.flatnonzero(eligible)
-        budget = max(int(math.floor(self.max_query_fraction * self.n_steps + 1e-9)) - self.n_queries, 0)
-        if continuing.size + new.size > budget:
-            dropped = continuing[budget:]
-            self._plan_left[dropped] = 0  # the budget is hard: even a promised plan stops
-            continuing = continuing[:budget]
-            order = np.argsort(-np.asarray(uncertainty)[new], kind="stable")
-            new = new[order][: budget - continuing.size]
-        if continuing.size == 0 and new.size == 0:
-            return actions, used
-
-        self.n_queries += continuing.size + new.size
-        self.n_plans += new.size
-        chosen = np.concatenate([continuing, new])
-        expert_actions, ok = self._expert_actions(obs, continuing, new)  # (len(chosen), n_agents), (len(chosen),)
-        executed = actions.copy()
+        self.n_queries += chosen.size
+        self.n_gated_queries += continuing.size + new.size
+        if warming:
+            self.n_warmup_queries += forced.size
+        else:
+            self.n_jump_start_queries += forced.size
+        expert_actions, ok = self._expert_actions(obs, chosen)  # (len(chosen), n_agents), (len(chosen),)
         good = chosen[ok]
         executed[good] = expert_actions[ok]
         used[good] = True
         self.n_expert_steps += int(ok.sum())
-        # Plan bookkeeping: a new plan promises plan_horizon - 1 more steps; a failure ends the plan.
-        is_new = np.zeros(len(chosen), dtype=bool)
-        is_new[continuing.size :] = True
-        self._plan_left[chosen[is_new]] = self.plan_horizon - 1
-        self._plan_step[chosen[is_new]] = 0
-        self._plan_left[chosen[~is_new]] -= 1
-        self._plan_step[chosen] += 1
-        for env in chosen[~ok]:
-            self._plan_left[env] = 0
-            self._plans.pop(int(env), None)
+        # Gated plans: a new one that started promises plan_horizon - 1 more steps; a failure ends it.
+        new_ok = ok[forced.size + continuing.size :]
+        self.n_plans += int(new_ok.sum())
+        self._plan_left[new[new_ok]] = self.plan_horizon - 1
+        self._plan_left[continuing] -= 1
+        self._plan_left[chosen[~ok]] = 0
         for env in good:
             self.on_expert_step({key: value[env] for key, value in obs.items()}, executed[env])
         return executed, used
 
     # ------------------------------------------------------------------ internals
+    def _reset_envs(self, n_envs: int) -> None:
+        self._plan_left = np.zeros(n_envs, dtype=np.int64)
+        self._episode_step = np.zeros(n_envs, dtype=np.int64)
+        self._jump_h = np.zeros(n_envs, dtype=np.int64)
+        self._warmup_expert = np.zeros(n_envs, dtype=bool)
+        self._new_episodes(np.arange(n_envs))
+
+    def _new_episodes(self, envs: np.ndarray) -> None:
+        """Per-episode draws for ``envs`` whose episode just started."""
+        assert self._plan_left is not None and self._episode_step is not None
+        assert self._jump_h is not None and self._warmup_expert is not None
+        if envs.size == 0:
+            return
+        self._plan_left[envs] = 0  # a plan never outlives its episode
+        self._episode_step[envs] = 0
+        self._warmup_expert[envs] = self._rng.random(envs.size) < self.warmup_expert_fraction
+        h_max = self._jump_start_limit()
+        self._jump_h[envs] = self._rng.integers(0, h_max + 1, envs.size) if h_max > 0 else 0
+
+    def _jump_start_limit(self) -> int:
+        """JSRL's current largest prefix ``h_max``: linear from ``jump_start_steps`` to 0."""
+        if self.jump_start_steps == 0 or self.model is None:
+            return 0
+        progress = 1.0 - float(self.model._current_progress_remaining)  # 0 -> 1 over training
+        return int(round(self.jump_start_steps * max(1.0 - progress / self.jump_start_fraction, 0.0)))
+
+    def _set_margin(self) -> None:
+        if self.expert_margin is None or self.model is None:
+            return
+        model: Any = self.model
+        weight = self.expert_margin(model._current_progress_remaining) if callable(self.expert_margin) else self.expert_margin
+        model.expert_margin = max(float(weight), 0.0)
+
+    def _gated(self, uncertainty: np.ndarray, forced: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Envs the gate hands to the expert: plans going on, then new crossings, within the rate budget."""
+        assert self._plan_left is not None and self._budget_origin is not None
+        n_envs = uncertainty.shape[0]
+        not_forced = np.ones(n_envs, dtype=bool)
+        not_forced[forced] = False
+        continuing = np.flatnonzero((self._plan_left > 0) & not_forced)
+        free = (self._plan_left == 0) & not_forced
+        crossed = free & (uncertainty > self.threshold)
+        self._adapt(int(crossed.sum()), int(free.sum()))
+        eligible = crossed.copy()
+        if self.query_schedule is not None and eligible.any():
+            model: Any = self.model
+            keep = float(np.clip(self.query_schedule(model._current_progress_remaining), 0.0, 1.0))
+            eligible &= self._rng.random(n_envs) < keep
+        new = np.flatnonzero(eligible)
+        origin_steps, origin_gated = self._budget_origin
+        allowed = math.floor(self.max_query_fraction * (self.n_steps - origin_steps) + 1e-9)
+        budget = max(allowed - (self.n_gated_queries - origin_gated), 0)
+        if continuing.size + new.size > budget:
+            self._plan_left[continuing[budget:]] = 0  # the budget is hard: even a promised plan stops
+            continuing = continuing[:budget]
+            order = np.argsort(-uncertainty[new], kind="stable")
+            new = new[order][: budget - continuing.size]
+        return continuing, new
+
+    def _within_total_budget(
+        self, forced: np.ndarray, continuing: np.ndarray, new: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Apply ``max_queries`` and ``max_planner_seconds`` (gated envs first, then the schedules)."""
+        if self.max_planner_seconds is not None and self.planner_seconds >= self.max_planner_seconds:
+            empty = np.zeros(0, dtype=np.int64)
+            return empty, empty, empty
+        if self.max_queries is None:
+            return forced, continuing, new
+        left = max(self.max_queries - self.n_queries, 0)
+        continuing = continuing[:left]
+        new = new[: left - continuing.size]
+        forced = forced[: left - continuing.size - new.size]
+        return forced, continuing, new
+
     def _remember(self, uncertainty: np.ndarray) -> None:
         values = np.asarray(uncertainty, dtype=np.float64).reshape(-1)[-self.window :]
         start = self._n_recent % self.window
@@ -420,86 +570,51 @@ class ExpertExplorationCallback(BaseCallback):
         except concurrent.futures.TimeoutError:
             raise TimeoutError(f"no answer within planner_timeout={self.planner_timeout} s") from None
 
-    def _ask(self, fn: Callable[..., Any], obs: dict[str, np.ndarray], envs: np.ndarray, *extra: Any) -> Any:
-        """Call the planner on the observations of ``envs``; ``None`` (failures counted) if it raises."""
+    def _expert_actions(self, obs: dict[str, np.ndarray], envs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Ask the planner once for ``envs``; :return: int64 actions and which of them are valid (failures counted)."""
+        n_agents = np.asarray(obs["action_mask"]).shape[1]
+        shape = (envs.size, n_agents)
+        fail = np.zeros(shape, dtype=np.int64), np.zeros(envs.size, dtype=bool)
+        fn = self.planner.predict if hasattr(self.planner, "predict") else self.planner
         batch = {key: value[envs] for key, value in obs.items()}
+        start = time.perf_counter()
         try:
-            out = self._call(fn, batch, *extra)
+            out = self._call(fn, batch)
         except Exception as exc:  # noqa: BLE001 (any planner error falls back to the agents)
             self._fail(envs.size, f"{type(exc).__name__}: {exc}")
-            return None
-        return out[0] if isinstance(out, tuple) else out
-
-    def _valid(
-        self, actions: Any, obs: dict[str, np.ndarray], envs: np.ndarray, shape: tuple[int, ...]
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Validate planner output of ``shape``; :return: int64 actions and a per-env ok mask (failures counted)."""
+            return fail
+        finally:
+            self.planner_seconds += time.perf_counter() - start
+        out = out[0] if isinstance(out, tuple) else out
         try:
-            arr = np.asarray(actions)
+            arr = np.asarray(out)
             ok_shape = arr.shape == shape and (np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating))
         except Exception:  # noqa: BLE001 (ragged or exotic objects)
             ok_shape = False
         if not ok_shape:
-            got = getattr(actions, "shape", type(actions).__name__)
-            self._fail(envs.size, f"returned actions of shape {got}, expected {shape}")
-            return np.zeros(shape, dtype=np.int64), np.zeros(envs.size, dtype=bool)
-        finite = (
-            np.isfinite(arr) & (arr == np.round(arr)) if np.issubdtype(arr.dtype, np.floating) else np.ones(arr.shape, bool)
-        )
-        ints = np.where(finite, arr, -1).astype(np.int64)
-        mask = np.asarray(obs["action_mask"])[envs].astype(bool)  # (k, n_agents, n_actions)
-        first = ints if ints.ndim == 2 else ints[:, 0]
-        ok = self._available(first, mask)
-        if ints.ndim == 3:  # a whole plan: only its first step can be checked against today's mask
-            ok &= ((ints >= 0) & (ints < mask.shape[-1])).all(axis=(1, 2))
+            self._fail(envs.size, f"returned actions of shape {getattr(out, 'shape', type(out).__name__)}, expected {shape}")
+            return fail
+        if np.issubdtype(arr.dtype, np.floating):
+            arr = np.where(np.isfinite(arr) & (arr == np.round(arr)), arr, -1)
+        ints = arr.astype(np.int64)
+        ok = available_actions(ints, np.asarray(obs["action_mask"])[envs].astype(bool))
         if not ok.all():
             bad = int(np.flatnonzero(~ok)[0])
-            self._fail(
-                int((~ok).sum()),
-                f"action {first[bad].tolist()} for env {int(envs[bad])} is not available under its action mask",
-            )
+            reason = f"action {ints[bad].tolist()} for env {int(envs[bad])} is not available under its action mask"
+            self._fail(int((~ok).sum()), reason)
         return ints, ok
 
-    @staticmethod
-    def _available(actions: np.ndarray, mask: np.ndarray) -> np.ndarray:
-        """:return: ``(k,)`` True where every agent's action is in range and available."""
-        n_actions = mask.shape[-1]
-        in_range = (actions >= 0) & (actions < n_actions)
-        picked = np.take_along_axis(mask, np.clip(actions, 0, n_actions - 1)[..., None], axis=-1)[..., 0]
-        return (in_range & picked).all(axis=-1)
 
-    def _expert_actions(
-        self, obs: dict[str, np.ndarray], continuing: np.ndarray, new: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """Expert joint actions for ``continuing`` then ``new`` envs, and which of them are valid."""
-        assert self._plan_step is not None
-        n_agents = np.asarray(obs["action_mask"]).shape[1]
-        chosen = np.concatenate([continuing, new])
-        actions = np.zeros((chosen.size, n_agents), dtype=np.int64)
-        ok = np.zeros(chosen.size, dtype=bool)
-        open_loop = self.plan_horizon > 1 and hasattr(self.planner, "predict_plan")
-        if not open_loop:  # ask for one step, for every chosen env at once
-            fn = self.planner.predict if hasattr(self.planner, "predict") else self.planner
-            out = self._ask(fn, obs, chosen)
-            if out is not None:
-                actions, ok = self._valid(out, obs, chosen, (chosen.size, n_agents))
-            return actions, ok
-        # Open loop: follow stored plans, ask for new ones.
-        mask = np.asarray(obs["action_mask"]).astype(bool)
-        for row, env in enumerate(continuing):
-            plan = self._plans.get(int(env))
-            if plan is not None and self._plan_step[env] < len(plan):
-                actions[row] = plan[self._plan_step[env]]
-                ok[row] = bool(self._available(actions[row][None], mask[env][None])[0])
-        if (~ok[: continuing.size]).any():
-            self._fail(int((~ok[: continuing.size]).sum()), "a stored plan's action is not available under the action mask")
-        if new.size:
-            out = self._ask(self.planner.predict_plan, obs, new, self.plan_horizon)
-            if out is not None:
-                plans, new_ok = self._valid(out, obs, new, (new.size, self.plan_horizon, n_agents))
-                for row, env in enumerate(new):
-                    if new_ok[row]:
-                        self._plans[int(env)] = plans[row]
-                actions[continuing.size :] = plans[:, 0]
-                ok[continuing.size :] = new_ok
-        return actions, ok
+def available_actions(actions: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """:return: ``(k,)`` True where every agent's action of ``actions (k, n_agents)`` is in range and available
+    under ``mask (k, n_agents, n_actions)``."""
+    n_actions = mask.shape[-1]
+    in_range = (actions >= 0) & (actions < n_actions)
+    picked = np.take_along_axis(mask, np.clip(actions, 0, n_actions - 1)[..., None], axis=-1)[..., 0]
+    return (in_range & picked.astype(bool)).all(axis=-1)
+
+
+def _check_fraction(name: str, value: float, open_low: bool = False) -> None:
+    low_ok = value > 0.0 if open_low else value >= 0.0
+    if not (low_ok and value <= 1.0):
+        raise ValueError(f"{name} must be in {'(0' if open_low else '[0'}, 1], got {value}.")

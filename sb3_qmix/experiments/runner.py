@@ -138,7 +138,17 @@ def _init_worker(threads: int) -> None:
 
 
 #: the expert's counters a result.json reports (its adaptive-threshold state stays in the checkpoints)
-EXPERT_COUNTERS = ("n_steps", "n_queries", "n_expert_steps", "n_plans", "n_failures")
+EXPERT_COUNTERS = (
+    "n_steps",
+    "n_queries",
+    "n_gated_queries",
+    "n_warmup_queries",
+    "n_jump_start_queries",
+    "n_expert_steps",
+    "n_plans",
+    "n_failures",
+    "planner_seconds",
+)
 
 
 def train_run(job: RunJob) -> RunOutcome:

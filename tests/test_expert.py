@@ -375,6 +375,12 @@ def test_margin_weight_follows_its_schedule_and_is_restored():
     assert model.expert_margin == pytest.approx(0.5)
     cb.on_training_end()
     assert model.expert_margin == 0.0 and model.expert_margin_gap == 0.8
+    decaying = attached(
+        qmix(ensemble_size=2, n_envs=2), ExpertExplorationCallback(ConstPlanner(), expert_margin=1.0, expert_margin_decay=0.5)
+    )
+    decaying.model._current_progress_remaining = 0.75  # a quarter through: half of the decay
+    decaying.on_step()
+    assert decaying.model.expert_margin == pytest.approx(0.5)
 
 
 # ---------------------------------------------------------------------- failures

@@ -87,6 +87,8 @@ class ExpertExplorationCallback(BaseCallback):
         callback trains: a float, or a function of SB3's progress remaining (1 -> 0), e.g.
         ``LinearSchedule(1.0, 0.0, 0.5)`` to anneal it (``None``: keep the model's ``expert_margin``).
     :param expert_margin_gap: the margin ``l(a_E, a)`` of that loss (DQfD: 0.8), as ``QMIX(expert_margin_gap=)``.
+    :param expert_margin_decay: anneal a float ``expert_margin`` linearly to 0 over this fraction of
+        training (``None``: constant), the YAML-friendly form of a schedule.
     :param expert_batch_share: fraction of every minibatch drawn from episodes that hold expert
         steps (``None``: none reserved, episodes drawn uniformly).
     :param protected_fraction: share of the buffer's slots that episodes with expert steps may hold
@@ -122,6 +124,7 @@ class ExpertExplorationCallback(BaseCallback):
         plan_horizon: int = 1,
         expert_margin: float | Callable[[float], float] | None = None,
         expert_margin_gap: float = 0.8,
+        expert_margin_decay: float | None = None,
         expert_batch_share: float | None = None,
         protected_fraction: float = 0.0,
         planner_timeout: float | None = None,
@@ -163,6 +166,8 @@ class ExpertExplorationCallback(BaseCallback):
             raise ValueError(f"warmup_steps must be >= 0 or None, got {warmup_steps}.")
         if (isinstance(expert_margin, (int, float)) and expert_margin < 0) or expert_margin_gap < 0:
             raise ValueError(f"expert_margin and expert_margin_gap must be >= 0, got {expert_margin}, {expert_margin_gap}.")
+        if expert_margin_decay is not None:
+            _check_fraction("expert_margin_decay", expert_margin_decay, open_low=True)
         if planner_timeout is not None and planner_timeout <= 0:
             raise ValueError(f"planner_timeout must be > 0 seconds or None, got {planner_timeout}.")
         if window < 10:
@@ -183,6 +188,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.plan_horizon = int(plan_horizon)
         self.expert_margin = expert_margin
         self.expert_margin_gap = float(expert_margin_gap)
+        self.expert_margin_decay = expert_margin_decay
         self.expert_batch_share = expert_batch_share
         self.protected_fraction = float(protected_fraction)
         self.planner_timeout = planner_timeout
@@ -466,8 +472,14 @@ class ExpertExplorationCallback(BaseCallback):
         if self.expert_margin is None or self.model is None:
             return
         model: Any = self.model
-        weight = self.expert_margin(model._current_progress_remaining) if callable(self.expert_margin) else self.expert_margin
-        model.expert_margin = max(float(weight), 0.0)
+        remaining = float(model._current_progress_remaining)
+        if callable(self.expert_margin):
+            weight = float(self.expert_margin(remaining))
+        else:
+            weight = float(self.expert_margin)
+            if self.expert_margin_decay is not None:
+                weight *= max(1.0 - (1.0 - remaining) / self.expert_margin_decay, 0.0)
+        model.expert_margin = max(weight, 0.0)
 
     def _gated(self, uncertainty: np.ndarray, forced: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Envs the gate hands to the expert: plans going on, then new crossings, within the rate budget."""

@@ -617,3 +617,49 @@ def test_adaptive_threshold_starts_from_the_uncertainties_at_the_end_of_warmup()
     drive(model, np.full(4, 100.0))
     # The 0.9 quantile of the last 200 warm-up values (steps 200-249: 68-84 +-10%), not of the first ones (~5).
     assert 75 < cb.threshold < 95, cb.threshold
+
+
+# ---------------------------------------------------------------------- bootstrapped Q heads
+def test_stacked_heads_equal_independent_linear_layers():
+    from sb3_qmix.qmix.heads import StackedQHeads
+
+    heads = StackedQHeads(3, n_features=8, n_actions=5)
+    x = th.randn(3, 4, 2, 8)
+    out = heads(x)
+    for k in range(3):
+        th.testing.assert_close(out[k], x[k] @ heads.weight[k] + heads.bias[k, 0])
+    assert not th.allclose(heads.weight[0], heads.weight[1])
+
+
+def test_head_ensemble_trains_every_member_and_leaves_the_main_update_unchanged(tmp_path):
+    runs = []
+    for size, kind in ((1, "mixers"), (3, "heads")):
+        model = qmix(ensemble_size=size, seed=5, ensemble_type=kind)
+        if size > 1:
+            before = model.ensemble.heads.weight.detach().clone()
+        model.learn(300)
+        runs.append((model.replay_buffer.actions.copy(), th.nn.utils.parameters_to_vector(model.policy.online_parameters())))
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    th.testing.assert_close(runs[0][1], runs[1][1])
+    assert ((model.ensemble.heads.weight.detach() - before).flatten(1).abs().sum(1) > 0).all(), "every head trained"
+    obs = model.get_env().reset()
+    uncertainty = model.predict_uncertainty(obs)
+    assert uncertainty.shape == (2,) and (uncertainty > 0).all()
+    # the heads give each member its own agent utilities: members disagree about single agents' actions
+    feats, _ = model.policy.agent_net.features(th.as_tensor(obs["obs"]))
+    with th.no_grad():
+        q = model.ensemble.heads(feats.expand(3, *feats.shape))  # (K, n_envs, N, A)
+    assert (q.std(dim=0) > 1e-4).all()
+    model.save(tmp_path / "heads.zip")
+    loaded = QMIX.load(tmp_path / "heads.zip", env=spread())
+    assert loaded.ensemble_type == "heads"
+    np.testing.assert_allclose(loaded.predict_uncertainty(obs), uncertainty, rtol=1e-5)
+    with pytest.raises(ValueError, match="ensemble_type"):
+        qmix(ensemble_type="bagging")
+
+
+def test_head_ensemble_drives_the_expert_callback():
+    model = qmix(ensemble_size=3, ensemble_type="heads", n_envs=4, learning_starts=100, buffer_size=2_000)
+    cb = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.1, max_query_fraction=1.0)
+    model.learn(1_200, callback=cb)
+    assert 0.04 < cb.n_gated_queries / (cb.n_steps - 100) < 0.2 and cb.n_failures == 0

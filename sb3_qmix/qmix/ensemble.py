@@ -299,7 +299,7 @@ class MixerEnsemble(nn.Module):
         filled: th.Tensor,
         td_targets: Callable[[th.Tensor], th.Tensor],
         weights: th.Tensor | None = None,
-        max_grad_norm: float = 10.0,
+        max_grad_norm: float | None = 10.0,
     ) -> float:
         """One gradient step of all members on their TD losses.
 
@@ -310,7 +310,7 @@ class MixerEnsemble(nn.Module):
         :param td_targets: maps the target members' ``(K, b, T)`` next values to TD targets.
         :param weights: ``(K, b)`` bootstrap weight of each episode for each member; ``None`` when the
             episodes were already resampled by :meth:`sample_episodes`.
-        :param max_grad_norm: gradient clipping norm, per member.
+        :param max_grad_norm: gradient clipping norm, per member (``None``: no clipping).
         :return: the mean member loss.
         """
         # (Evaluating online and target members as one 2K-member pass was measured slower: the
@@ -325,6 +325,7 @@ class MixerEnsemble(nn.Module):
         losses = ((q_tot - targets).pow(2) * mask).flatten(1).sum(1) / n_filled  # (K,)
         self.optimizer.zero_grad()
         losses.sum().backward()  # members share no parameters: the sum trains each on its own loss
-        clip_grad_norm_per_member_([self.members.flat], max_grad_norm)
+        if max_grad_norm is not None:
+            clip_grad_norm_per_member_([self.members.flat], max_grad_norm)
         self.optimizer.step()
         return float(losses.mean().item())

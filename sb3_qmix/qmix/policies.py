@@ -134,12 +134,25 @@ class QMIXPolicy(BasePolicy):
         :param generator: torch generator for the exploration draws.
         :return: actions ``(B, n_agents)``, next hidden state, utilities ``(B, n_agents, n_actions)``.
         """
-        q, hidden = self.agent_net(obs, hidden)
+        actions, hidden, q, _ = self.act_with_features(obs, mask, hidden, epsilon, generator)
+        return actions, hidden, q
+
+    def act_with_features(
+        self,
+        obs: th.Tensor,
+        mask: th.Tensor,
+        hidden: th.Tensor | None,
+        epsilon: float = 0.0,
+        generator: th.Generator | None = None,
+    ) -> tuple[th.Tensor, th.Tensor | None, th.Tensor, th.Tensor]:
+        """:meth:`act`, also returning the agent features ``(B, n_agents, F)`` the utilities came from."""
+        features, hidden = self.agent_net.features(obs, hidden)
+        q = self.agent_net.q_layer(features)
         actions = masked_argmax(q, mask)
         if epsilon > 0.0:
             explore = th.rand(actions.shape, generator=generator, device=actions.device) < epsilon
             actions = th.where(explore, random_available(mask, generator), actions)
-        return actions, hidden, q
+        return actions, hidden, q, features
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         assert isinstance(observation, dict)

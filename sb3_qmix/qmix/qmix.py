@@ -24,6 +24,7 @@ from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
 from sb3_qmix.envs.make import make_ma_vec_env
 from sb3_qmix.qmix.ensemble import MixerEnsemble
+from sb3_qmix.qmix.heads import HeadEnsemble
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
 from sb3_qmix.qmix.returns import lambda_returns
 
@@ -80,7 +81,11 @@ class QMIX(OffPolicyAlgorithm):
     :param ensemble_size: ``K`` bootstrapped mixers beside the main one (:mod:`sb3_qmix.qmix.ensemble`)
         whose std of ``Q_tot`` at the greedy joint action is ``last_uncertainty`` (1: no ensemble, no cost).
         They train on detached agent utilities with their own optimizer, so the main update is unchanged.
-    :param ensemble_kwargs: keyword arguments of :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble`
+    :param ensemble_type: ``"mixers"`` (:class:`~sb3_qmix.qmix.ensemble.MixerEnsemble`: ``K`` mixers over
+        the main utilities, which can disagree only about mixing) or ``"heads"``
+        (:class:`~sb3_qmix.qmix.heads.HeadEnsemble`: ``K`` bootstrapped Q heads on the agent network's
+        features, each with its own mixer, which can disagree about the agents' own values).
+    :param ensemble_kwargs: keyword arguments of the ensemble class
         (``embed_dim``, ``hypernet_dim``, ``batch_size``, ``optimizer_kwargs``, ...; by default the
         policy's widths and optimizer, and an eighth of ``batch_size`` episodes per member and update).
     :param expert_margin: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
@@ -134,6 +139,7 @@ class QMIX(OffPolicyAlgorithm):
         normalize_reward: bool = True,
         td_lambda: float = 0.6,
         ensemble_size: int = 1,
+        ensemble_type: str = "mixers",
         ensemble_kwargs: dict[str, Any] | None = None,
         expert_margin: float = 0.0,
         expert_margin_gap: float = 0.8,
@@ -199,12 +205,15 @@ class QMIX(OffPolicyAlgorithm):
         if int(ensemble_size) != ensemble_size or ensemble_size < 1:
             raise ValueError(f"ensemble_size must be an integer >= 1, got {ensemble_size}. Fix: 1 (off) or e.g. 5.")
         self.ensemble_size = int(ensemble_size)
+        if ensemble_type not in ("mixers", "heads"):
+            raise ValueError(f"Unknown ensemble_type {ensemble_type!r}. Fix: use 'mixers' or 'heads'.")
+        self.ensemble_type = ensemble_type
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
         if expert_margin < 0 or expert_margin_gap < 0:
             raise ValueError(f"expert_margin and expert_margin_gap must be >= 0, got {expert_margin}, {expert_margin_gap}.")
         self.expert_margin = expert_margin
         self.expert_margin_gap = expert_margin_gap
-        self.ensemble: MixerEnsemble | None = None
+        self.ensemble: MixerEnsemble | HeadEnsemble | None = None
         # Called at every acting step while learning (see _sample_action); None: the agent acts alone.
         self.expert_hook: ExpertHook | None = None
         self.last_uncertainty: np.ndarray | None = None  # (n_envs,) ensemble std at the last acting step
@@ -296,7 +305,13 @@ class QMIX(OffPolicyAlgorithm):
         )
         kwargs.update(self.ensemble_kwargs)
         # Always hypernetwork mixers, also beside a VDN main mixer: VDN has no weights to disagree on.
-        self.ensemble = MixerEnsemble(self.ensemble_size, policy.n_agents, policy.state_dim, **kwargs).to(self.device)
+        if getattr(self, "ensemble_type", "mixers") == "heads":
+            n_features = policy.agent_net.q_layer.in_features
+            self.ensemble = HeadEnsemble(
+                self.ensemble_size, policy.n_agents, policy.state_dim, n_features, policy.n_actions, **kwargs
+            ).to(self.device)
+        else:
+            self.ensemble = MixerEnsemble(self.ensemble_size, policy.n_agents, policy.state_dim, **kwargs).to(self.device)
 
     def _convert_episodic_train_freq(self) -> None:
         # SB3 cannot count episodes across several envs; express the same ratio in vector steps.
@@ -327,9 +342,7 @@ class QMIX(OffPolicyAlgorithm):
         mask = th.as_tensor(observation["action_mask"], device=self.device).bool()
         return obs, mask
 
-    def _sample_action(
-        self, learning_starts: int, action_noise: Any = None, n_envs: int = 1
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def _sample_action(self, learning_starts: int, action_noise: Any = None, n_envs: int = 1) -> tuple[np.ndarray, np.ndarray]:
         """Epsilon-greedy joint actions for all envs (uniform over available actions while warming up).
 
         With an ensemble, ``last_uncertainty`` is updated from the same forward pass. With an
@@ -343,9 +356,9 @@ class QMIX(OffPolicyAlgorithm):
         epsilon = 1.0 if self.num_timesteps < learning_starts else self.exploration_rate
         obs, mask = self._obs_tensors(self._last_obs)
         with th.no_grad():
-            actions, self._hidden, q = self.policy.act(obs, mask, self._hidden, epsilon)
+            actions, self._hidden, q, features = self.policy.act_with_features(obs, mask, self._hidden, epsilon)
             if self.ensemble is not None:
-                self.last_uncertainty = self._uncertainty_from_q(q, mask, self._last_obs["state"])
+                self.last_uncertainty = self._uncertainty_from(q, features, mask, self._last_obs["state"])
                 self.logger.record_mean("expert/uncertainty_mean", float(self.last_uncertainty.mean()))
         actions_np = actions.cpu().numpy()
         if self.expert_hook is not None:
@@ -369,11 +382,16 @@ class QMIX(OffPolicyAlgorithm):
         """Env reward units per trained Q unit (rewards are divided by their running std when normalised)."""
         return float(np.sqrt(self.reward_rms.var + 1e-8)) if self.normalize_reward else 1.0
 
-    def _uncertainty_from_q(self, q: th.Tensor, mask: th.Tensor, state: np.ndarray) -> np.ndarray:
+    def _uncertainty_from(self, q: th.Tensor, features: th.Tensor, mask: th.Tensor, state: np.ndarray) -> np.ndarray:
+        """Ensemble std of ``Q_tot`` at the greedy joint action, in env reward units: ``(n_envs,)``."""
         assert self.ensemble is not None
-        q_greedy = q.masked_fill(~mask, MASKED_Q).amax(dim=-1)  # (n_envs, N) utilities of the greedy actions
         state_t = th.as_tensor(state, dtype=th.float32, device=self.device)
-        return self.ensemble.std(q_greedy, state_t).cpu().numpy() * self._q_unit()
+        if isinstance(self.ensemble, HeadEnsemble):
+            std = self.ensemble.std(features, masked_argmax(q, mask), state_t)
+        else:
+            q_greedy = q.masked_fill(~mask, MASKED_Q).amax(dim=-1)  # (n_envs, N) utilities of the greedy actions
+            std = self.ensemble.std(q_greedy, state_t)
+        return std.cpu().numpy() * self._q_unit()
 
     def _hidden_from(self, state: np.ndarray | None, batch_size: int) -> th.Tensor | None:
         """The hidden state a caller passed as ``(B, n_agents, H)`` (zeros when ``None``); ``None`` if not recurrent."""
@@ -399,8 +417,8 @@ class QMIX(OffPolicyAlgorithm):
             return np.zeros(obs.shape[0], dtype=np.float32)
         hidden = self._hidden_from(state, obs.shape[0])
         with th.no_grad():
-            q, _ = self.policy.agent_net(obs, hidden)
-            return self._uncertainty_from_q(q, mask, states)
+            _, _, q, features = self.policy.act_with_features(obs, mask, hidden)
+            return self._uncertainty_from(q, features, mask, states)
 
     def _store_transition(
         self,
@@ -456,11 +474,13 @@ class QMIX(OffPolicyAlgorithm):
         losses, q_taken_means, td_abs, margin_losses, ensemble_losses = [], [], [], [], []
         for _ in range(gradient_steps):
             batch = self.replay_buffer.sample(batch_size)
-            q = policy.agent_net.forward_sequence(batch.obs)  # (B, T+1, N, A)
+            features = policy.agent_net.features_sequence(batch.obs)  # (B, T+1, N, F)
+            q = policy.agent_net.q_layer(features)  # (B, T+1, N, A)
             q_taken = q[:, :-1].gather(-1, batch.actions.unsqueeze(-1)).squeeze(-1)  # (B, T, N)
             q_tot = policy.mixer(q_taken, batch.state[:, :-1])  # (B, T)
             with th.no_grad():
-                q_target = policy.agent_net_target.forward_sequence(batch.obs)[:, 1:]  # (B, T, N, A)
+                target_features = policy.agent_net_target.features_sequence(batch.obs)[:, 1:]  # (B, T, N, F)
+                q_target = policy.agent_net_target.q_layer(target_features)  # (B, T, N, A)
                 next_mask = batch.action_mask[:, 1:]
                 chooser = q[:, 1:].detach() if self.double_q else q_target
                 next_actions = masked_argmax(chooser, next_mask)  # (B, T, N)
@@ -477,9 +497,12 @@ class QMIX(OffPolicyAlgorithm):
                 margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
             policy.optimizer.step()
-            if self.ensemble is not None:
+            if isinstance(self.ensemble, HeadEnsemble):
+                ensemble_losses.append(self._train_heads(batch, features.detach(), target_features, reward_scale))
+            elif self.ensemble is not None:
                 ensemble_losses.append(self._train_ensemble(batch, q_taken.detach(), q_next, reward_scale))
             losses.append(loss.item())
             q_taken_means.append(((q_taken.mean(-1) * batch.filled).sum() / n_filled).item() / reward_scale)
@@ -496,7 +519,7 @@ class QMIX(OffPolicyAlgorithm):
             self.logger.record("train/ensemble_loss", float(np.mean(ensemble_losses)))
 
     def _train_ensemble(self, batch: Any, q_taken: th.Tensor, q_next: th.Tensor, reward_scale: float) -> float:
-        """One step of the ensemble members on the batch the main update just used.
+        """One step of the mixer ensemble on the batch the main update just used.
 
         Each member fits ``r + gamma * (1 - terminated) * Q_tot_target_k(q_next, s')`` with the main
         target's utilities ``q_next`` at the double-Q next actions and its own target mixer, on its own
@@ -508,30 +531,58 @@ class QMIX(OffPolicyAlgorithm):
         :param reward_scale: factor applied to rewards in the TD target.
         :return: the members' mean loss.
         """
+        assert isinstance(self.ensemble, MixerEnsemble)
+        (q_taken, q_next, states, filled), td_targets, weights = self._member_batches(
+            batch, reward_scale, q_taken, q_next, batch.state, batch.filled
+        )
+        return self.ensemble.train_step(q_taken, q_next, states, filled, td_targets, weights, self.max_grad_norm)
+
+    def _train_heads(self, batch: Any, features: th.Tensor, target_features: th.Tensor, reward_scale: float) -> float:
+        """One step of the bootstrapped Q heads (:class:`~sb3_qmix.qmix.heads.HeadEnsemble`) on the same batch.
+
+        :param batch: the sampled :class:`~sb3_qmix.common.buffers.EpisodeBatch`.
+        :param features: ``(B, T + 1, N, F)`` detached online agent features.
+        :param target_features: ``(B, T, N, F)`` target agent features at the next steps.
+        :param reward_scale: factor applied to rewards in the TD target.
+        :return: the members' mean loss.
+        """
+        assert isinstance(self.ensemble, HeadEnsemble)
+        tensors, td_targets, weights = self._member_batches(
+            batch, reward_scale, features, target_features, batch.actions, batch.action_mask[:, 1:], batch.state, batch.filled
+        )
+        return self.ensemble.train_step(*tensors, td_targets, weights, self.max_grad_norm)
+
+    def _member_batches(
+        self, batch: Any, reward_scale: float, *tensors: th.Tensor
+    ) -> tuple[tuple[th.Tensor, ...], Callable[[th.Tensor], th.Tensor], th.Tensor | None]:
+        """Give each ensemble member its episodes: a bootstrap resample of the minibatch, or all of it weighted.
+
+        :param tensors: ``(B, ...)`` per-episode tensors to hand out.
+        :return: the tensors as ``(K, b, ...)``, the members' TD-target function ``(K, b, T) -> (K, b, T)``,
+            and the ``(K, B)`` member weights (``None`` when resampled).
+        """
         ensemble = self.ensemble
         assert ensemble is not None
         K, (B, T) = ensemble.n_members, batch.rewards.shape
         weights = batch.bootstrap
         if weights is None:  # a buffer without stored weights (e.g. loaded from a K=1 run): draw them now
             weights = th.poisson(th.ones(B, K, device=self.device), generator=ensemble._generator(th.device(self.device)))
-        states, rewards, terminated, filled = batch.state, batch.rewards * reward_scale, batch.terminated, batch.filled
+        per_episode = (*tensors, batch.rewards * reward_scale, batch.terminated, batch.filled)
         idx = ensemble.sample_episodes(weights)  # (K, b) or None
         if idx is not None:  # each member's own episodes: (B, ...) -> (K, b, ...)
-            q_taken, q_next, states = q_taken[idx], q_next[idx], states[idx]
-            rewards, terminated, filled = rewards[idx], terminated[idx], filled[idx]
+            out = tuple(x[idx] for x in per_episode)
             member_weights = None
         else:  # every member on all episodes, weighted
-            q_taken, q_next, states, rewards, terminated, filled = (
-                x.expand(K, *x.shape) for x in (q_taken, q_next, states, rewards, terminated, filled)
-            )
+            out = tuple(x.expand(K, *x.shape) for x in per_episode)
             member_weights = weights.T  # (K, B)
+        rewards, terminated, filled = out[-3:]
 
         def td_targets(q_tot_next: th.Tensor) -> th.Tensor:  # (K, b, T) -> (K, b, T)
-            # Members folded into the batch axis; the loop-free form of _td_targets (same values).
+            # Members folded into the batch axis.
             r, d, f, q = (x.reshape(-1, T) for x in (rewards, terminated, filled, q_tot_next))
             return lambda_returns(r, d, f, q, gamma=self.gamma, td_lambda=self.td_lambda).view(K, -1, T)
 
-        return ensemble.train_step(q_taken, q_next, states, filled, td_targets, member_weights, self.max_grad_norm)
+        return out[:-3], td_targets, member_weights
 
     def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """DQfD's supervised large-margin loss on the agent utilities of expert steps.

@@ -663,3 +663,34 @@ def test_head_ensemble_drives_the_expert_callback():
     cb = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.1, max_query_fraction=1.0)
     model.learn(1_200, callback=cb)
     assert 0.04 < cb.n_gated_queries / (cb.n_steps - 100) < 0.2 and cb.n_failures == 0
+
+
+def test_advice_labels_the_agents_own_steps_and_the_margin_loss_learns_it():
+    model = qmix(ensemble_size=2, n_envs=16, learning_starts=0, buffer_size=2_000)
+    cb = attached(
+        model, ExpertExplorationCallback(ConstPlanner(action=3), max_query_fraction=0.0, advice_fraction=0.5, warmup_steps=0)
+    )
+    obs = model.env.reset()
+    model._last_obs = obs
+    agents = np.ones((16, 2), dtype=np.int64)
+    executed, used = model.expert_hook(obs, agents, np.zeros(16, dtype=np.float32))
+    np.testing.assert_array_equal(executed, agents)  # advice never acts
+    assert not used.any() and cb.n_queries == 0 and 3 < cb.n_advice < 13
+    labels = model.replay_buffer.pending_labels
+    advised = (labels >= 0).all(axis=1)
+    assert advised.sum() == cb.n_advice and (labels[advised] == 3).all() and (labels[~advised] == -1).all()
+    # in training, the labels reach the buffer and the margin loss raises the advised action
+    trained = qmix(ensemble_size=2, n_envs=4, learning_starts=100, buffer_size=2_000)
+    trained.learn(
+        1_500,
+        callback=ExpertExplorationCallback(
+            ConstPlanner(action=3), max_query_fraction=0.0, advice_fraction=1.0, expert_margin=5.0
+        ),
+    )
+    buf = trained.replay_buffer
+    done = buf.complete
+    assert (buf.labels[done] == 3).mean() > 0.8
+    assert buf.expert[done].sum() == 0, "advised steps are not expert steps"
+    obs = trained.get_env().reset()
+    actions, _ = trained.predict(obs, deterministic=True)
+    assert (actions == 3).mean() > 0.7  # a uniformly random policy: 0.2

@@ -25,6 +25,7 @@ class EpisodeBatch(NamedTuple):
     terminated: th.Tensor  # (B, T) 1.0 where the episode really ended (not a time limit)
     filled: th.Tensor  # (B, T) 1.0 on real steps, 0.0 on padding
     expert: th.Tensor  # (B, T) 1.0 where an expert chose the joint action
+    labels: th.Tensor  # (B, T, n_agents) int64 the expert's joint action where known (acted or advised), else -1
     indices: np.ndarray  # (B,) buffer slots sampled
     bootstrap: th.Tensor | None = None  # (B, K) per-episode weights of K ensemble members (None: no ensemble)
 
@@ -84,6 +85,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.rewards = np.zeros((E, L), dtype=np.float32)
         self.terminated = np.zeros((E, L), dtype=np.float32)
         self.expert = np.zeros((E, L), dtype=np.float32)
+        self.labels = np.full((E, L, n_agents), -1, dtype=np.int64)
         self.lengths = np.zeros(E, dtype=np.int64)  # filled steps per slot
         if n_bootstrap < 0:
             raise ValueError(f"n_bootstrap must be >= 0, got {n_bootstrap}.")
@@ -99,8 +101,10 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
         self._step = np.zeros(n_envs, dtype=np.int64)
         self._n_transitions = 0
-        # Set by the expert hook before `add`: which envs' actions came from an expert.
+        # Set by the expert hook before `add`: which envs' actions came from an expert, and the expert's
+        # advice (its joint action, -1 where none) for envs the agents acted in.
         self.pending_expert: np.ndarray | None = None
+        self.pending_labels: np.ndarray | None = None
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # Buffers pickled before demonstrations were tracked: no expert slot known, no share, no protection.
@@ -108,6 +112,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
         if "has_expert" not in state:
             self.has_expert = self.expert.any(axis=1) & self.complete
             self.expert_share, self.protected_fraction = 0.0, 0.0
+        if "labels" not in state:
+            self.labels = np.where(self.expert[..., None] > 0, self.actions, -1)
+            self.pending_labels = None
 
     # ----------------------------------------------------------------- writing
     def _advance(self) -> int:
@@ -167,7 +174,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
         """
         action = np.asarray(action).reshape(self.n_envs, -1)
         expert = self.pending_expert if self.pending_expert is not None else np.zeros(self.n_envs, dtype=bool)
-        self.pending_expert = None
+        labels = getattr(self, "pending_labels", None)
+        labels = np.full(action.shape, -1, dtype=np.int64) if labels is None else np.asarray(labels, dtype=np.int64)
+        self.pending_expert, self.pending_labels = None, None
         done = np.asarray(done, dtype=bool).reshape(self.n_envs)
         for env in np.flatnonzero(self._slot < 0):
             self._open_slot(env)
@@ -183,6 +192,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.rewards[slots, t] = np.asarray(reward).reshape(self.n_envs)
         self.terminated[slots, t] = done & ~timeout
         self.expert[slots, t] = expert
+        self.labels[slots, t] = np.where(expert[:, None], action, labels)  # an expert's own action is its label
         self.has_expert[slots[expert]] = True
         self._write_obs(slots, t + 1, next_obs, np.arange(self.n_envs))
         self._step = t + 1
@@ -258,6 +268,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             terminated=to(self.terminated[batch_inds, :T]),
             filled=to(filled),
             expert=to(self.expert[batch_inds, :T]),
+            labels=th.as_tensor(self.labels[batch_inds, :T], device=self.device),
             indices=batch_inds,
             bootstrap=to(self.bootstrap[batch_inds]) if getattr(self, "bootstrap", None) is not None else None,
         )

@@ -52,7 +52,8 @@ class ExpertExplorationCallback(BaseCallback):
 
     Counting: a *query* is one env step handed to the expert (``n_queries``, failed ones
     included; ``n_gated_queries``, ``n_warmup_queries`` and ``n_jump_start_queries`` split it by
-    cause), ``n_expert_steps`` the successful ones, ``n_plans`` the gated plans that started (a
+    cause), ``n_advice`` the advice-only calls (see ``advice_fraction``), ``n_expert_steps`` the
+    successful queries, ``n_plans`` the gated plans that started (a
     failed first step starts none), ``n_failures`` the failed queries, ``planner_seconds`` the
     planner's wall time. Rates are over every step this callback has seen (``n_steps``).
 
@@ -71,7 +72,7 @@ class ExpertExplorationCallback(BaseCallback):
     :param max_query_fraction: hard budget of gated queries, counted from the end of warm-up:
         ``n_gated_queries <= max_query_fraction * (steps since warm-up)`` at every step; the most
         uncertain envs go first, plans already running before them.
-    :param max_queries: cap on all queries (``None``: none).
+    :param max_queries: cap on all queries and advice (``None``: none).
     :param max_planner_seconds: cap on the planner's total wall time in seconds (``None``: none).
     :param warmup_steps: no gated queries before the model's ``num_timesteps`` reaches this
         (``None``: the model's ``learning_starts``, while the ensemble has not been trained).
@@ -79,6 +80,10 @@ class ExpertExplorationCallback(BaseCallback):
         random, as QMIX alone; 1: all expert).
     :param jump_start_steps: JSRL's largest expert prefix ``h_max`` in env steps (0: off).
     :param jump_start_fraction: fraction of training over which ``h_max`` falls to 0.
+    :param advice_fraction: after warm-up, the fraction of the steps the agents act in on which the
+        planner is also asked for its joint action as *advice*: the agents' actions are executed and
+        the expert's is stored as the step's label (``replay_buffer.labels``), which the margin loss
+        then teaches (DAgger-style labels on the learner's own states; 0: off).
     :param query_schedule: optional decay of the gate: a function of SB3's progress remaining
         (1 -> 0) giving the probability in [0, 1] that an eligible new gated query is made.
     :param plan_horizon: steps an env stays with the expert once the gate hands it over, without
@@ -120,6 +125,7 @@ class ExpertExplorationCallback(BaseCallback):
         warmup_expert_fraction: float = 0.0,
         jump_start_steps: int = 0,
         jump_start_fraction: float = 0.5,
+        advice_fraction: float = 0.0,
         query_schedule: Callable[[float], float] | None = None,
         plan_horizon: int = 1,
         expert_margin: float | Callable[[float], float] | None = None,
@@ -152,6 +158,7 @@ class ExpertExplorationCallback(BaseCallback):
         _check_fraction("warmup_expert_fraction", warmup_expert_fraction)
         _check_fraction("jump_start_fraction", jump_start_fraction, open_low=True)
         _check_fraction("protected_fraction", protected_fraction)
+        _check_fraction("advice_fraction", advice_fraction)
         if expert_batch_share is not None:
             _check_fraction("expert_batch_share", expert_batch_share)
         if max_queries is not None and (int(max_queries) != max_queries or max_queries < 0):
@@ -184,6 +191,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.warmup_expert_fraction = float(warmup_expert_fraction)
         self.jump_start_steps = int(jump_start_steps)
         self.jump_start_fraction = float(jump_start_fraction)
+        self.advice_fraction = float(advice_fraction)
         self.query_schedule = query_schedule
         self.plan_horizon = int(plan_horizon)
         self.expert_margin = expert_margin
@@ -204,6 +212,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.n_gated_queries = 0
         self.n_warmup_queries = 0
         self.n_jump_start_queries = 0
+        self.n_advice = 0
         self.n_expert_steps = 0
         self.n_plans = 0
         self.n_failures = 0
@@ -272,6 +281,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.logger.record("expert/query_rate", self.query_rate)
         self.logger.record("expert/n_queries", self.n_queries)
         self.logger.record("expert/n_expert_steps", self.n_expert_steps)
+        self.logger.record("expert/n_advice", self.n_advice)
         self.logger.record("expert/failures", self.n_failures)
         self.logger.record("expert/planner_seconds", self.planner_seconds)
         if math.isfinite(self.threshold):
@@ -298,7 +308,7 @@ class ExpertExplorationCallback(BaseCallback):
             print(
                 f"ExpertExplorationCallback: {self.n_queries} queries in {self.n_steps} env steps "
                 f"(rate {self.query_rate:.3f}: {self.n_warmup_queries} warm-up, {self.n_jump_start_queries} jump start, "
-                f"{self.n_gated_queries} gated in {self.n_plans} plans), {self.n_failures} failures, "
+                f"{self.n_gated_queries} gated in {self.n_plans} plans), {self.n_advice} advice, {self.n_failures} failures, "
                 f"{self.planner_seconds:.1f} s in the planner"
             )
 
@@ -314,6 +324,7 @@ class ExpertExplorationCallback(BaseCallback):
         "n_gated_queries",
         "n_warmup_queries",
         "n_jump_start_queries",
+        "n_advice",
         "n_expert_steps",
         "n_plans",
         "n_failures",
@@ -417,7 +428,8 @@ class ExpertExplorationCallback(BaseCallback):
         forced, continuing, new = self._within_total_budget(forced, continuing, new)
         executed, used = actions.copy(), np.zeros(n_envs, dtype=bool)
         chosen = np.concatenate([forced, continuing, new])
-        if chosen.size == 0:
+        advised = empty if warming else self._advised(n_envs, chosen)
+        if chosen.size + advised.size == 0:
             return executed, used
 
         self.n_queries += chosen.size
@@ -426,7 +438,14 @@ class ExpertExplorationCallback(BaseCallback):
             self.n_warmup_queries += forced.size
         else:
             self.n_jump_start_queries += forced.size
-        expert_actions, ok = self._expert_actions(obs, chosen)  # (len(chosen), n_agents), (len(chosen),)
+        self.n_advice += advised.size
+        asked = np.concatenate([chosen, advised])
+        expert_actions, ok = self._expert_actions(obs, asked)  # (len(asked), n_agents), (len(asked),)
+        if advised.size:  # advice only labels the step: the agents' actions are executed
+            labels = np.full(actions.shape, -1, dtype=np.int64)
+            labels[advised[ok[chosen.size :]]] = expert_actions[chosen.size :][ok[chosen.size :]]
+            model.replay_buffer.pending_labels = labels
+        expert_actions, ok = expert_actions[: chosen.size], ok[: chosen.size]
         good = chosen[ok]
         executed[good] = expert_actions[ok]
         used[good] = True
@@ -440,6 +459,19 @@ class ExpertExplorationCallback(BaseCallback):
         for env in good:
             self.on_expert_step({key: value[env] for key, value in obs.items()}, executed[env])
         return executed, used
+
+    def _advised(self, n_envs: int, chosen: np.ndarray) -> np.ndarray:
+        """Envs the agents act in that get the expert's advice this step (within the total budgets)."""
+        if self.advice_fraction == 0.0:
+            return np.zeros(0, dtype=np.int64)
+        free = np.ones(n_envs, dtype=bool)
+        free[chosen] = False
+        advised = np.flatnonzero(free & (self._rng.random(n_envs) < self.advice_fraction))
+        if self.max_planner_seconds is not None and self.planner_seconds >= self.max_planner_seconds:
+            return advised[:0]
+        if self.max_queries is not None:
+            advised = advised[: max(self.max_queries - self.n_queries - self.n_advice - chosen.size, 0)]
+        return advised
 
     # ------------------------------------------------------------------ internals
     def _reset_envs(self, n_envs: int) -> None:
@@ -516,7 +548,7 @@ class ExpertExplorationCallback(BaseCallback):
             return empty, empty, empty
         if self.max_queries is None:
             return forced, continuing, new
-        left = max(self.max_queries - self.n_queries, 0)
+        left = max(self.max_queries - self.n_queries - self.n_advice, 0)
         continuing = continuing[:left]
         new = new[: left - continuing.size]
         forced = forced[: left - continuing.size - new.size]

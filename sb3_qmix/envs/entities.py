@@ -54,9 +54,7 @@ def validate_layout(layout: Any, obs_dim: int) -> EntityLayout:
     try:
         groups = tuple((str(name), int(count), int(size)) for name, count, size in layout)
     except (TypeError, ValueError) as exc:
-        raise ValueError(
-            f"entity_layout must be a sequence of (name, count, size) tuples, got {layout!r}."
-        ) from exc
+        raise ValueError(f"entity_layout must be a sequence of (name, count, size) tuples, got {layout!r}.") from exc
     if not groups or any(count <= 0 or size <= 0 for _, count, size in groups):
         raise ValueError(f"entity_layout groups need positive count and size, got {groups}.")
     covered = layout_size(groups)

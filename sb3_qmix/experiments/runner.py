@@ -144,6 +144,7 @@ EXPERT_COUNTERS = (
     "n_gated_queries",
     "n_warmup_queries",
     "n_jump_start_queries",
+    "n_advice",
     "n_expert_steps",
     "n_plans",
     "n_failures",

@@ -89,7 +89,8 @@ class QMIX(OffPolicyAlgorithm):
         (``embed_dim``, ``hypernet_dim``, ``batch_size``, ``optimizer_kwargs``, ...; by default the
         policy's widths and optimizer, and an eighth of ``batch_size`` episodes per member and update).
     :param expert_margin: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
-        agent utilities of expert steps, ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` (0: off).
+        agent utilities of steps whose expert joint action ``a_E`` is known (the expert played it, or
+        advised it on the learner's own step), ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` (0: off).
         :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` sets it while it trains.
     :param expert_margin_gap: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
         utilities are trained in (rewards divided by their running std when ``normalize_reward``).
@@ -463,7 +464,7 @@ class QMIX(OffPolicyAlgorithm):
         ``Q_tot(s_t, u_t) = mixer(Q_i(o_i, u_i) for the stored actions u_t, s_t)`` and the target
         ``r_t + gamma * (1 - terminated_t) * Q_tot_target(s_{t+1}, u*)``, where ``u*`` maximises the
         online utilities over available actions (double Q). Time-limit cuts are not terminations,
-        so they bootstrap. With ``expert_margin > 0`` the large-margin loss on expert steps is added
+        so they bootstrap. With ``expert_margin > 0`` the large-margin loss on expert-labelled steps is added
         (:meth:`_margin_loss`); with an ensemble, its members then take one step on the same batch.
         """
         self.policy.set_training_mode(True)
@@ -491,8 +492,10 @@ class QMIX(OffPolicyAlgorithm):
             n_filled = batch.filled.sum().clamp(min=1.0)
             loss = td_error.pow(2).sum() / n_filled
             if self.expert_margin > 0.0:
-                expert_steps = batch.expert * batch.filled  # (B, T)
-                margin_loss = self._margin_loss(q[:, :-1], batch.actions, batch.action_mask[:, :-1], expert_steps)
+                # Steps with the expert's joint action: those it played and those it advised on.
+                labelled = (batch.labels >= 0).all(dim=-1).float() * batch.filled  # (B, T)
+                labels = batch.labels.clamp(min=0)
+                margin_loss = self._margin_loss(q[:, :-1], labels, batch.action_mask[:, :-1], labelled)
                 loss = loss + self.expert_margin * margin_loss
                 margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
@@ -585,16 +588,16 @@ class QMIX(OffPolicyAlgorithm):
         return out[:-3], td_targets, member_weights
 
     def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
-        """DQfD's supervised large-margin loss on the agent utilities of expert steps.
+        """DQfD's supervised large-margin loss on the agent utilities of expert-labelled steps.
 
         ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` with ``l = expert_margin_gap`` for ``a != a_E``
         and 0 for ``a_E``, over available actions; it is 0 once the expert's action leads all others
         by the gap, and it pushes ``Q_i(o, a_E)`` up (and the others down) until then.
 
         :param q: ``(B, T, N, A)`` utilities.
-        :param actions: ``(B, T, N)`` stored (expert) actions.
+        :param actions: ``(B, T, N)`` the expert's actions (anything on unlabelled steps).
         :param mask: ``(B, T, N, A)`` bool available actions.
-        :param weights: ``(B, T)`` 1 on expert steps (0 elsewhere and on padding).
+        :param weights: ``(B, T)`` 1 on labelled steps (0 elsewhere and on padding).
         :return: the mean over expert agent-steps (0 when the batch holds none).
         """
         margins = th.full_like(q, self.expert_margin_gap).scatter_(-1, actions.unsqueeze(-1), 0.0)

@@ -1,13 +1,13 @@
-"""QMIX with expert exploration: a planner acts where the mixer ensemble is unsure.
+"""QMIX with expert exploration: the recipe of docs/guide/expert.md, at the callback's defaults.
 
     python examples/expert_exploration.py --total-timesteps 200000
 
 ``QMIX(..., ensemble_size=5)`` trains five bootstrapped mixers beside the main one; the std of
-their ``Q_tot`` at the greedy joint action is the model's uncertainty. The
-``ExpertExplorationCallback`` hands the joint action of the most uncertain envs (about
-``target_query_rate`` of the steps, with an adaptive threshold) to the planner; those steps are
-stored with an expert flag and, with ``expert_margin > 0``, also teach the agents the expert's
-actions through a large-margin loss.
+their ``Q_tot`` at the greedy joint action is the model's uncertainty. With its defaults the
+``ExpertExplorationCallback`` lets the planner play the first 10,000 env steps (instead of random
+actions), then hands it the most uncertain envs (about 20% of the steps, adaptive threshold);
+expert steps are stored with a flag, a quarter of every minibatch comes from episodes that hold
+them, and a large-margin loss teaches the agents the expert's actions.
 """
 
 from __future__ import annotations
@@ -26,8 +26,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--learning-starts", type=int, default=1_000)
     parser.add_argument("--planner", choices=["astar", "hungarian"], default="astar")
     parser.add_argument("--ensemble-size", type=int, default=5)
-    parser.add_argument("--target-query-rate", type=float, default=0.1, help="fraction of env steps handed to the expert")
-    parser.add_argument("--expert-margin", type=float, default=1.0, help="weight of the large-margin loss (0: off)")
+    parser.add_argument("--warmup-steps", type=int, default=None, help="expert-played warm-up (default: 10,000)")
     parser.add_argument("--n-eval-episodes", type=int, default=10)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
@@ -40,13 +39,7 @@ def main(argv: list[str] | None = None) -> None:
         seed=args.seed,
     )
     planner = AStarPlanner() if args.planner == "astar" else HungarianPlanner()
-    callback = ExpertExplorationCallback(
-        planner,
-        uncertainty_threshold="adaptive",
-        target_query_rate=args.target_query_rate,
-        expert_margin=args.expert_margin,
-        verbose=1,
-    )
+    callback = ExpertExplorationCallback(planner, warmup_steps=args.warmup_steps, verbose=1)
     model.learn(total_timesteps=args.total_timesteps, callback=callback)
 
     print(

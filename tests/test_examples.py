@@ -91,7 +91,7 @@ CASES: dict[str, tuple[str, list[str], list[str]]] = {
         [],
     ),
     "expert_exploration.py": (
-        "--total-timesteps 1200 --learning-starts 200 --n-eval-episodes 1",
+        "--total-timesteps 1200 --learning-starts 200 --warmup-steps 400 --n-eval-episodes 1",
         [
             r"expert queries [1-9]\d* of 1200 env steps \(rate 0\.\d+\), expert transitions [1-9]\d*, failures 0",
             rf"ensemble uncertainty at reset: mean {NUMBER} over 8 envs",

@@ -44,7 +44,7 @@ def test_every_shipped_config_validates(name):
 @pytest.mark.parametrize("name", SUITES)
 def test_every_shipped_suite_validates(name):
     suite = load_suite(CONFIGS / name)
-    assert suite.seeds == [0, 1, 2, 3, 4] and len(suite.experiments) >= 5
+    assert suite.seeds == list(range(len(suite.seeds))) and len(suite.seeds) >= 2 and len(suite.experiments) >= 3
 
 
 def test_shipped_configs_are_the_papers_experiments():

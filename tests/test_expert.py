@@ -193,10 +193,11 @@ def test_adaptive_threshold_hits_the_target_rate_on_any_q_scale(scale):
 
 def test_adaptive_threshold_in_training_gives_about_the_target_rate():
     model = qmix(ensemble_size=3, n_envs=4, learning_starts=100, buffer_size=2_000)  # holds every step
-    cb = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.1, max_query_fraction=1.0)
+    cb = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.1, max_query_fraction=1.0, warmup_steps=100)
     model.learn(1_600, callback=cb)
-    rate_after_warmup = cb.n_queries / (cb.n_steps - 100)
+    rate_after_warmup = cb.n_gated_queries / (cb.n_steps - 100)
     assert 0.06 < rate_after_warmup < 0.15, rate_after_warmup
+    assert cb.n_warmup_queries == 100, "the expert plays the warm-up by default"
     assert cb.n_failures == 0 and cb.n_expert_steps == cb.n_queries == model.replay_buffer.expert.sum()
 
 
@@ -233,9 +234,12 @@ def test_max_query_fraction_is_a_hard_budget():
 def test_warmup_and_query_schedule_stop_queries():
     model = qmix(ensemble_size=2, n_envs=4)
     cb = attached(
-        model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=10**9)
+        model,
+        ExpertExplorationCallback(
+            ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=1.0, warmup_steps=10**9, warmup_expert_fraction=0.0
+        ),
     )
-    assert not any(drive(model, np.ones(4)).any() for _ in range(20)), "no queries during warm-up"
+    assert not any(drive(model, np.ones(4)).any() for _ in range(20)), "no gated queries during warm-up"
     model = qmix(ensemble_size=2, n_envs=4)
     cb = attached(
         model,
@@ -273,8 +277,12 @@ def test_gated_budget_is_a_rate_from_the_end_of_warmup_not_banked_during_it():
     # Measured before the fix: 0.278 of the steps after warm-up went to the expert against a cap of 0.25,
     # because the budget counted the warm-up's steps too and was spent in a burst when it ended.
     model = qmix(ensemble_size=2, n_envs=8)
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=0.25))
-    model.learning_starts = 400
+    cb = attached(
+        model,
+        ExpertExplorationCallback(
+            ConstPlanner(), uncertainty_threshold=0.0, max_query_fraction=0.25, warmup_steps=400, warmup_expert_fraction=0.0
+        ),
+    )
     for _ in range(50):  # warm-up: 400 env steps, no queries
         drive(model, np.ones(8))
         model.num_timesteps += 8
@@ -450,7 +458,7 @@ def test_action_unavailable_under_the_mask_is_a_failure():
 def test_callback_in_a_callback_list_with_eval_and_checkpoint(tmp_path):
     model = qmix(ensemble_size=3, n_envs=2)
     model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
-    expert = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.2, expert_margin=1.0)
+    expert = ExpertExplorationCallback(HungarianPlanner(), warmup_steps=50)  # the defaults otherwise
     eval_cb = EvalCallback(spread(1, seed=99), n_eval_episodes=2, eval_freq=100, log_path=str(tmp_path), verbose=0)
     ckpt = CheckpointCallback(save_freq=150, save_path=str(tmp_path), name_prefix="qmix")
     model.learn(600, callback=CallbackList([expert, eval_cb, ckpt]), log_interval=1)
@@ -608,7 +616,17 @@ def test_loop_free_lambda_returns_equal_the_recursion(td_lambda):
 
 def test_adaptive_threshold_starts_from_the_uncertainties_at_the_end_of_warmup():
     model = qmix(ensemble_size=2, n_envs=4)
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), warmup_steps=1_000, window=200, max_query_fraction=1.0))
+    cb = attached(
+        model,
+        ExpertExplorationCallback(
+            ConstPlanner(),
+            warmup_steps=1_000,
+            warmup_expert_fraction=0.0,
+            target_query_rate=0.1,
+            window=200,
+            max_query_fraction=1.0,
+        ),
+    )
     rng = np.random.default_rng(0)
     for step in range(250):  # warm-up (4 envs per step): uncertainties rise from ~1 to ~85
         model.num_timesteps = 4 * step
@@ -660,7 +678,7 @@ def test_head_ensemble_trains_every_member_and_leaves_the_main_update_unchanged(
 
 def test_head_ensemble_drives_the_expert_callback():
     model = qmix(ensemble_size=3, ensemble_type="heads", n_envs=4, learning_starts=100, buffer_size=2_000)
-    cb = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.1, max_query_fraction=1.0)
+    cb = ExpertExplorationCallback(HungarianPlanner(), target_query_rate=0.1, max_query_fraction=1.0, warmup_steps=100)
     model.learn(1_200, callback=cb)
     assert 0.04 < cb.n_gated_queries / (cb.n_steps - 100) < 0.2 and cb.n_failures == 0
 
@@ -681,12 +699,15 @@ def test_advice_labels_the_agents_own_steps_and_the_margin_loss_learns_it():
     assert advised.sum() == cb.n_advice and (labels[advised] == 3).all() and (labels[~advised] == -1).all()
     # in training, the labels reach the buffer and the margin loss raises the advised action
     trained = qmix(ensemble_size=2, n_envs=4, learning_starts=100, buffer_size=2_000)
-    trained.learn(
-        1_500,
-        callback=ExpertExplorationCallback(
-            ConstPlanner(action=3), max_query_fraction=0.0, advice_fraction=1.0, expert_margin=5.0
-        ),
+    advising = ExpertExplorationCallback(
+        ConstPlanner(action=3),
+        max_query_fraction=0.0,
+        advice_fraction=1.0,
+        expert_margin=5.0,
+        warmup_steps=100,
+        warmup_expert_fraction=0.0,
     )
+    trained.learn(1_500, callback=advising)
     buf = trained.replay_buffer
     done = buf.complete
     assert (buf.labels[done] == 3).mean() > 0.8

@@ -1,4 +1,4 @@
-# Base of the expert-recipe sweep (examples/configs/recipe_sweep.yaml): MlpPolicy at QMIX's
+# Base of the expert-recipe sweep (examples/configs/recipe_round1_suite.yaml): MlpPolicy at QMIX's
 # defaults (VecSimpleSpread x 8, N=3) with a mixer ensemble of 5 and no expert, 100k env steps.
 # MlpPolicy trains ~5x faster than AttnPolicy, which makes the sweep affordable on 2 cores; the
 # winning recipe is then measured on AttnPolicy (examples/configs/expert_suite.yaml).

@@ -18,6 +18,7 @@ ObsSlice = dict[str, np.ndarray]  # one env's observation: obs (n_agents, obs_di
 Recorder = Callable[[ObsSlice, np.ndarray], None]
 
 MIN_ADAPTIVE_SAMPLES = 100  # uncertainties seen before an adaptive threshold is trusted
+DEFAULT_WARMUP_STEPS = 10_000  # expert-played warm-up when warmup_steps is None (the measured recipe)
 
 
 class ExpertExplorationCallback(BaseCallback):
@@ -44,6 +45,12 @@ class ExpertExplorationCallback(BaseCallback):
     ``protected_fraction`` of the buffer (Hester et al. 2018). The callback installs QMIX's
     ``expert_hook`` when training starts and removes it (and its settings) when training ends;
     evaluation (``model.predict``, e.g. in an ``EvalCallback``) never asks the expert.
+
+    The defaults are the recipe measured in docs/results.md for an expert of A*'s cost (about a
+    millisecond a call): the first 10,000 env steps played by the expert, the margin loss at
+    weight 1, a quarter of every minibatch from expert episodes, and the gate at 20% of the steps.
+    For a costly expert (an LLM) bound the planner's time with ``max_planner_seconds`` or lower
+    the fractions.
 
     Budgets: ``max_query_fraction`` caps the *gated* queries as a rate counted from the end of
     warm-up (nothing banked during warm-up is spent later); ``max_queries`` and
@@ -74,8 +81,9 @@ class ExpertExplorationCallback(BaseCallback):
         uncertain envs go first, plans already running before them.
     :param max_queries: cap on all queries and advice (``None``: none).
     :param max_planner_seconds: cap on the planner's total wall time in seconds (``None``: none).
-    :param warmup_steps: no gated queries before the model's ``num_timesteps`` reaches this
-        (``None``: the model's ``learning_starts``, while the ensemble has not been trained).
+    :param warmup_steps: length of the warm-up in the model's ``num_timesteps``: no gated queries
+        before it ends (``None``: the larger of the model's ``learning_starts``, while the ensemble
+        is untrained, and 10,000).
     :param warmup_expert_fraction: fraction of the warm-up's episodes played by the expert (0: all
         random, as QMIX alone; 1: all expert).
     :param jump_start_steps: JSRL's largest expert prefix ``h_max`` in env steps (0: off).
@@ -117,22 +125,22 @@ class ExpertExplorationCallback(BaseCallback):
         self,
         planner: Any,
         uncertainty_threshold: float | str = "adaptive",
-        target_query_rate: float = 0.1,
+        target_query_rate: float = 0.2,
         max_query_fraction: float = 0.25,
         max_queries: int | None = None,
         max_planner_seconds: float | None = None,
         warmup_steps: int | None = None,
-        warmup_expert_fraction: float = 0.0,
+        warmup_expert_fraction: float = 1.0,
         jump_start_steps: int = 0,
         jump_start_fraction: float = 0.5,
         advice_fraction: float = 0.0,
         query_schedule: Callable[[float], float] | None = None,
         plan_horizon: int = 1,
-        expert_margin: float | Callable[[float], float] | None = None,
+        expert_margin: float | Callable[[float], float] | None = 1.0,
         expert_margin_gap: float = 0.8,
         expert_margin_decay: float | None = None,
-        expert_batch_share: float | None = None,
-        protected_fraction: float = 0.0,
+        expert_batch_share: float | None = 0.25,
+        protected_fraction: float = 0.25,
         planner_timeout: float | None = None,
         window: int = 2_000,
         adapt_rate: float = 0.1,
@@ -314,6 +322,14 @@ class ExpertExplorationCallback(BaseCallback):
 
     # ------------------------------------------------------------------ public
     @property
+    def warmup_length(self) -> int:
+        """Env steps of warm-up: ``warmup_steps``, or (``None``) the larger of the model's ``learning_starts`` and 10,000."""
+        if self.warmup_steps is not None:
+            return int(self.warmup_steps)
+        model: Any = self.model
+        return max(int(model.learning_starts), DEFAULT_WARMUP_STEPS)
+
+    @property
     def query_rate(self) -> float:
         """Fraction of the env steps seen so far that were handed to the expert."""
         return self.n_queries / self.n_steps if self.n_steps else 0.0
@@ -407,7 +423,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.n_steps += n_envs
         uncertainty = np.asarray(uncertainty, dtype=np.float64)
         model: Any = self.model
-        warmup = model.learning_starts if self.warmup_steps is None else self.warmup_steps
+        warmup = self.warmup_length
         empty = np.zeros(0, dtype=np.int64)
         continuing, new = empty, empty
         if model.num_timesteps < warmup:

@@ -1,7 +1,7 @@
 # Which way of learning from the A* expert pays? Each arm adds one mechanism to the recipe_base
 # run (MlpPolicy, defaults, ensemble 5, 100k steps); every arm is paired by seed with `plain`.
-#   sb3-qmix benchmark examples/configs/recipe_sweep.yaml --workers 2
-#   sb3-qmix plot runs/recipe_sweep
+#   sb3-qmix benchmark examples/configs/recipe_round1_suite.yaml --workers 2
+#   sb3-qmix plot runs/recipe_round1_suite
 description: expert recipe sweep - gate, DQfD (margin + batch share + protected slots), expert warm-up, jump start
 seeds: 2
 experiments:

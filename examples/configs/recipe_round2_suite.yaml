@@ -1,7 +1,7 @@
-# Second round of the expert-recipe sweep (see recipe_sweep.yaml): the expert warm-up + DQfD arm,
+# Second round of the expert-recipe sweep (see recipe_round1_suite.yaml): the expert warm-up + DQfD arm,
 # the best of round one, with DAgger-style advice (the expert labels the learner's own steps),
 # a longer warm-up and a stronger margin, and the random-planner control of the leading arm.
-#   sb3-qmix benchmark examples/configs/recipe_sweep2.yaml --workers 2
+#   sb3-qmix benchmark examples/configs/recipe_round2_suite.yaml --workers 2
 description: expert recipe sweep, round 2 - advice, warm-up length, margin weight, control
 seeds: 2
 experiments:

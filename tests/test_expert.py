@@ -715,3 +715,13 @@ def test_advice_labels_the_agents_own_steps_and_the_margin_loss_learns_it():
     obs = trained.get_env().reset()
     actions, _ = trained.predict(obs, deterministic=True)
     assert (actions == 3).mean() > 0.7  # a uniformly random policy: 0.2
+
+
+def test_default_warmup_is_10k_steps_at_most_a_tenth_of_the_run_and_at_least_learning_starts():
+    model = qmix(ensemble_size=2, learning_starts=50)
+    cb = ExpertExplorationCallback(ConstPlanner())
+    cb.init_callback(model)
+    for total, expected in ((200_000, 10_000), (40_000, 4_000), (100, 50)):
+        model._total_timesteps = total
+        assert cb.warmup_length == expected
+    assert ExpertExplorationCallback(ConstPlanner(), warmup_steps=7).warmup_length == 7

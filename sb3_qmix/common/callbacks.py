@@ -47,7 +47,7 @@ class ExpertExplorationCallback(BaseCallback):
     evaluation (``model.predict``, e.g. in an ``EvalCallback``) never asks the expert.
 
     The defaults are the recipe measured in docs/results.md for an expert of A*'s cost (about a
-    millisecond a call): the first 10,000 env steps played by the expert, the margin loss at
+    millisecond a call): the first 10,000 env steps (at most a tenth of the run) played by the expert, the margin loss at
     weight 1, a quarter of every minibatch from expert episodes, and the gate at 20% of the steps.
     For a costly expert (an LLM) bound the planner's time with ``max_planner_seconds`` or lower
     the fractions.
@@ -83,7 +83,7 @@ class ExpertExplorationCallback(BaseCallback):
     :param max_planner_seconds: cap on the planner's total wall time in seconds (``None``: none).
     :param warmup_steps: length of the warm-up in the model's ``num_timesteps``: no gated queries
         before it ends (``None``: the larger of the model's ``learning_starts``, while the ensemble
-        is untrained, and 10,000).
+        is untrained, and 10,000 steps, at most a tenth of the run).
     :param warmup_expert_fraction: fraction of the warm-up's episodes played by the expert (0: all
         random, as QMIX alone; 1: all expert).
     :param jump_start_steps: JSRL's largest expert prefix ``h_max`` in env steps (0: off).
@@ -323,11 +323,14 @@ class ExpertExplorationCallback(BaseCallback):
     # ------------------------------------------------------------------ public
     @property
     def warmup_length(self) -> int:
-        """Env steps of warm-up: ``warmup_steps``, or (``None``) the larger of the model's ``learning_starts`` and 10,000."""
+        """Env steps of warm-up: ``warmup_steps``, or (``None``) the larger of the model's ``learning_starts``
+        and 10,000 steps (at most a tenth of this ``learn`` call's ``total_timesteps``)."""
         if self.warmup_steps is not None:
             return int(self.warmup_steps)
         model: Any = self.model
-        return max(int(model.learning_starts), DEFAULT_WARMUP_STEPS)
+        total = int(getattr(model, "_total_timesteps", 0) or 0)
+        default = min(DEFAULT_WARMUP_STEPS, total // 10) if total > 0 else DEFAULT_WARMUP_STEPS
+        return max(int(model.learning_starts), default)
 
     @property
     def query_rate(self) -> float:

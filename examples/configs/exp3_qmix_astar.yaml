@@ -13,3 +13,10 @@ expert:
   # (~0.2 s per query); A* gets the same budget so the two experts compare at equal queries.
   target_query_rate: 0.003
   max_query_fraction: 0.005
+  # The paper's mechanism only, as these experiments were run (docs/results.md): no expert warm-up,
+  # no margin loss, no demonstration share. The callback's defaults (the measured recipe) turn them
+  # on; examples/configs/expert_suite.yaml measures that recipe.
+  warmup_expert_fraction: 0.0
+  expert_margin: null
+  expert_batch_share: null
+  protected_fraction: 0.0

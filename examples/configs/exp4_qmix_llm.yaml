@@ -12,3 +12,8 @@ expert:
   # (~0.2 s per query); A* gets the same budget so the two experts compare at equal queries.
   target_query_rate: 0.003
   max_query_fraction: 0.005
+  # The paper's mechanism only, as in exp3_qmix_astar.yaml (no warm-up, margin or demonstration share).
+  warmup_expert_fraction: 0.0
+  expert_margin: null
+  expert_batch_share: null
+  protected_fraction: 0.0

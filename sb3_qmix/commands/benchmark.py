@@ -39,7 +39,8 @@ def run(args: argparse.Namespace) -> int:
     :param args: parsed arguments.
     :return: exit code: 0 all runs finished, 1 some failed, 2 bad input.
     """
-    from sb3_qmix.experiments.config import ConfigError, load_suite
+    from sb3_qmix.experiments.config import ConfigError
+    from sb3_qmix.experiments.suite import load_suite
 
     if args.workers < 1 or (args.seeds is not None and args.seeds < 1):
         print("sb3-qmix benchmark: error: --workers and --seeds must be >= 1", file=sys.stderr)

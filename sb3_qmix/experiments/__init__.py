@@ -12,9 +12,9 @@ from typing import Any
 _LAZY = {
     "ConfigError": "sb3_qmix.experiments.config",
     "ExperimentConfig": "sb3_qmix.experiments.config",
-    "Suite": "sb3_qmix.experiments.config",
+    "Suite": "sb3_qmix.experiments.suite",
     "load_config": "sb3_qmix.experiments.config",
-    "load_suite": "sb3_qmix.experiments.config",
+    "load_suite": "sb3_qmix.experiments.suite",
     "make_model": "sb3_qmix.experiments.build",
     "make_expert_callback": "sb3_qmix.experiments.build",
     "EvalCurveCallback": "sb3_qmix.experiments.evaluation",

@@ -37,7 +37,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from sb3_qmix.experiments.config import ConfigError, ExperimentConfig, Suite, read_yaml, save_config
+from sb3_qmix.experiments.config import ConfigError, ExperimentConfig, read_yaml, save_config
+from sb3_qmix.experiments.suite import Suite
 
 RESULT_FILE = "result.json"
 REFERENCES_FILE = "references.json"
@@ -370,7 +371,7 @@ def run_suite(
     in each); with ``workers=1`` they run one after another in this process. The random and
     scripted reference returns of each env config are measured here meanwhile.
 
-    :param suite: the suite (:func:`~sb3_qmix.experiments.config.load_suite`).
+    :param suite: the suite (:func:`~sb3_qmix.experiments.suite.load_suite`).
     :param runs_dir: the runs folder.
     :param workers: parallel worker processes.
     :param experiments: only these experiments (default: all).

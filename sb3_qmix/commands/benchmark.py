@@ -27,6 +27,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("--experiments", nargs="+", default=None, metavar="NAME", help="only these experiments")
     parser.add_argument("--total-timesteps", type=int, default=None, help="replace every config's budget")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per worker")
+    parser.add_argument(
+        "--launcher", choices=("local", "ray"), default="local",
+        help="local: --workers processes on this machine; ray: each run a Ray task (one CPU, or a GPU for "
+        "algorithm.device: cuda), RUNS_DIR on storage every node sees (needs pip install 'sb3_qmix[ray]')",
+    )  # fmt: skip
+    parser.add_argument(
+        "--address", default=None,
+        help="the Ray cluster (e.g. auto, or ray://HOST:10001; default: RAY_ADDRESS, else a new local cluster)",
+    )  # fmt: skip
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, train nothing")
     parser.add_argument("-v", "--verbose", action="store_true", help="print each evaluation and checkpoint")
     parser.set_defaults(func=run)
@@ -60,11 +69,14 @@ def run(args: argparse.Namespace) -> int:
             return 0
         outcome = run_suite(
             suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
-            threads=args.threads, verbose=int(args.verbose),
+            threads=args.threads, verbose=int(args.verbose), launcher=args.launcher, address=args.address,
         )  # fmt: skip
-    except ConfigError as exc:
+    except (ConfigError, ValueError) as exc:
         print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
         return 2
+    except ImportError as exc:
+        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
+        return 1
     counts = {status: sum(r.status == status for r in outcome.runs) for status in ("done", "skipped", "failed")}
     print(
         f"\n{len(outcome.runs)} runs in {outcome.wall_time:.0f} s: {counts['done']} trained, "

@@ -24,10 +24,8 @@ generators' streams, so a resumed run is not bit-identical to an uninterrupted o
 
 from __future__ import annotations
 
-import concurrent.futures
 import datetime
 import json
-import multiprocessing
 import os
 import shutil
 import time
@@ -126,16 +124,8 @@ def _tensorboard_available() -> bool:
 
 
 # ---------------------------------------------------------------------------------------------
-# one run (in a worker process, or in this one with workers=1)
+# one run (in a worker process or a Ray task, or in this one with workers=1)
 # ---------------------------------------------------------------------------------------------
-
-
-def _init_worker(threads: int) -> None:
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
-        os.environ[var] = str(threads)
-    import torch
-
-    torch.set_num_threads(threads)
 
 
 #: the expert's counters a result.json reports (its adaptive-threshold state stays in the checkpoints)
@@ -364,12 +354,18 @@ def run_suite(
     total_timesteps: int | None = None,
     threads: int = 1,
     verbose: int = 0,
+    launcher: str = "local",
+    address: str | None = None,
 ) -> SuiteOutcome:
     """Run a suite: skip finished runs, resume unfinished ones, train the rest.
 
-    With ``workers > 1`` runs go to that many spawned processes (``torch.set_num_threads(threads)``
-    in each); with ``workers=1`` they run one after another in this process. The random and
-    scripted reference returns of each env config are measured here meanwhile.
+    With the local launcher and ``workers > 1`` runs go to that many spawned processes
+    (``torch.set_num_threads(threads)`` in each); with ``workers=1`` they run one after another
+    in this process. With ``launcher="ray"`` each run is a Ray task (one CPU; one GPU as well
+    for a config with ``algorithm.device: cuda``) on the cluster at ``address``, see
+    :mod:`~sb3_qmix.experiments.launchers`; a task whose worker dies is run again and resumes
+    from its checkpoints. Either way the same seeds give the same ``result.json`` figures. The
+    random and scripted reference returns of each env config are measured here meanwhile.
 
     :param suite: the suite (:func:`~sb3_qmix.experiments.suite.load_suite`).
     :param runs_dir: the runs folder.
@@ -378,14 +374,18 @@ def run_suite(
     :param total_timesteps: a budget that replaces every config's (finished runs are not redone).
     :param threads: torch threads per worker.
     :param verbose: 1 prints each run's evaluations and checkpoints.
+    :param launcher: ``"local"`` or ``"ray"``.
+    :param address: the Ray cluster's address (``None``: ``RAY_ADDRESS``, else a new local cluster).
     :return: what happened to each run.
+    :raises ImportError: for ``launcher="ray"`` without Ray, naming the install command.
     """
     from sb3_qmix.experiments.build import check_expert_files
+    from sb3_qmix.experiments.launchers import gpus_of, make_launcher
 
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}.")
     start = time.perf_counter()
-    runs_dir = Path(runs_dir)
+    runs_dir = Path(os.path.abspath(runs_dir))  # Ray tasks may run elsewhere: the same path on shared storage
     jobs = plan_jobs(suite, runs_dir, experiments, total_timesteps, threads, verbose)
     outcome = SuiteOutcome()
     todo: list[RunJob] = []
@@ -421,24 +421,16 @@ def run_suite(
         else:
             print(f"{result.experiment} seed {result.seed}: FAILED: {result.error}", flush=True)
 
-    if workers == 1 or len(todo) <= 1:
-        _init_worker(threads)
-        references()
-        for job in todo:
-            report(train_run(job))
+    # One run left needs no worker process; a Ray cluster is worth it even for one.
+    workers = workers if len(todo) > 1 else 1
+    runner = make_launcher(launcher, workers=workers, threads=threads, address=address)
+    if not todo:
+        references()  # nothing to train: no cluster to connect to
     else:
-        context = multiprocessing.get_context("spawn")
-        with concurrent.futures.ProcessPoolExecutor(
-            min(workers, len(todo)), mp_context=context, initializer=_init_worker, initargs=(threads,)
-        ) as pool:
-            futures = {pool.submit(train_run, job): job for job in todo}
-            references()  # here, while the workers train
-            for future in concurrent.futures.as_completed(futures):
-                job = futures[future]
-                try:
-                    report(future.result())
-                except Exception as exc:  # noqa: BLE001 (a worker killed from outside: BrokenProcessPool)
-                    report(RunOutcome(job.experiment, job.seed, "failed", error=f"{type(exc).__name__}: {exc}"))
+        for job, result in runner.map(train_run, todo, meanwhile=references, gpus=lambda job: gpus_of(job.config)):
+            if isinstance(result, BaseException):  # the worker died and was not run again
+                result = RunOutcome(job.experiment, job.seed, "failed", error=f"{type(result).__name__}: {result}")
+            report(result)
     order = {(job.experiment, job.seed): i for i, job in enumerate(jobs)}
     outcome.runs.sort(key=lambda r: order[(r.experiment, r.seed)])
     outcome.wall_time = time.perf_counter() - start

@@ -1,0 +1,34 @@
+"""An env factory for the Ray tests: simple_spread that SIGKILLs its own process once, after a checkpoint.
+
+Used as ``env: killing_env:simple_spread`` (the tests put this folder on the workers' PYTHONPATH).
+A run on it dies the way a worker killed from outside dies (no exception, no cleanup), right
+after its first checkpoint is written, once: ``marker`` records that it happened.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+from typing import Any
+
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+
+class _KillAfterCheckpoint(BaseParallelWrapper):
+    def __init__(self, env: Any, checkpoints: str, marker: str) -> None:
+        super().__init__(env)
+        self.checkpoints, self.marker = Path(checkpoints), Path(marker)
+
+    def step(self, actions: Any) -> Any:
+        if not self.marker.exists() and any(self.checkpoints.glob("step_*/state.json")):
+            self.marker.write_text(str(os.getpid()))
+            os.kill(os.getpid(), signal.SIGKILL)
+        return super().step(actions)
+
+
+def simple_spread(N: int = 3, checkpoints: str = "", marker: str = "") -> Any:  # noqa: N803 (mpe2's name)
+    """:return: mpe2's simple_spread_v3 with ``N`` agents, killing its process after the first checkpoint in ``checkpoints``."""
+    from mpe2 import simple_spread_v3
+
+    return _KillAfterCheckpoint(simple_spread_v3.parallel_env(N=N), checkpoints, marker)

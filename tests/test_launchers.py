@@ -1,0 +1,192 @@
+"""Launchers of the benchmark runner: the local default, and Ray (a fake without a cluster; a real local cluster, slow)."""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import types
+from pathlib import Path
+
+import pytest
+
+from sb3_qmix.cli import main
+from sb3_qmix.experiments.launchers import LocalLauncher, RayLauncher, gpus_of, make_launcher
+from sb3_qmix.experiments.runner import run_suite
+from sb3_qmix.experiments.settings import ExperimentConfig
+from sb3_qmix.experiments.suite import load_suite
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_runner import make_suite  # noqa: E402
+
+TESTS = Path(__file__).resolve().parent
+#: what differs between two runs of the same seed: clocks
+CLOCKS = {"wall_time", "train_time", "finished"}
+
+
+def figures(runs: Path, experiment: str, seed: int = 0) -> dict:
+    result = json.loads((runs / experiment / f"seed_{seed}" / "result.json").read_text())
+    return {k: v for k, v in result.items() if k not in CLOCKS}
+
+
+# ---------------------------------------------------------------------------------------------- without a cluster
+
+
+def test_ray_launcher_without_ray_names_the_install_command(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError
+    suite = make_suite(tmp_path, seeds=1)
+    assert main(["benchmark", str(suite), "--runs-dir", str(tmp_path / "runs"), "--launcher", "ray"]) == 1
+    err = capsys.readouterr().err
+    assert "needs Ray" in err and "pip install 'sb3_qmix[ray]'" in err
+    assert not (tmp_path / "runs" / "tiny" / "seed_0" / "result.json").exists()
+
+
+def test_address_without_ray_launcher_is_bad_input(tmp_path, capsys):
+    suite = make_suite(tmp_path, seeds=1)
+    assert main(["benchmark", str(suite), "--runs-dir", str(tmp_path / "r"), "--address", "auto"]) == 2
+    assert "--launcher ray" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="unknown launcher 'slurm'"):
+        make_launcher("slurm")
+
+
+def test_local_launcher_takes_jobs_as_it_goes():
+    seen: list[str] = []
+
+    def jobs():
+        for job in (1, 2, 3):
+            seen.append(f"take {job}")
+            yield job
+
+    results = []
+    for job, value in LocalLauncher(workers=1).map(lambda x: x * 10, jobs(), meanwhile=lambda: seen.append("meanwhile")):
+        results.append((job, value))
+        seen.append(f"got {job}")
+    assert results == [(1, 10), (2, 20), (3, 30)]
+    # the next job is taken only after the previous result was handled: callers may decide it from the results
+    assert seen == ["meanwhile", "take 1", "got 1", "take 2", "got 2", "take 3", "got 3"]
+
+
+def test_a_run_asks_for_a_gpu_only_with_a_cuda_device():
+    assert gpus_of(ExperimentConfig()) == 0.0
+    assert gpus_of(ExperimentConfig(algorithm={"device": "cuda"})) == 1.0
+    assert gpus_of(ExperimentConfig(algorithm={"device": "cuda:1"})) == 1.0
+    assert gpus_of(ExperimentConfig(algorithm={"device": "cpu"})) == 0.0
+
+
+class FakeRayError(Exception):
+    pass
+
+
+class FakeRef:
+    """An ObjectRef stand-in (hashable, by identity)."""
+
+    def __init__(self, fn, args) -> None:
+        self.fn, self.args = fn, args
+
+
+class FakeRay(types.ModuleType):
+    """Ray's task API, run in this process: records each task's options; tasks of ``lost`` jobs die for good."""
+
+    def __init__(self, lost: tuple[str, ...] = ()) -> None:
+        super().__init__("ray")
+        self.exceptions = types.SimpleNamespace(RayError=FakeRayError)
+        self.options: list[dict] = []
+        self.lost = lost
+        self.in_flight = 0
+        self.max_in_flight = 0
+
+    def is_initialized(self) -> bool:
+        return True
+
+    def cluster_resources(self) -> dict:
+        return {"CPU": 2.0}
+
+    def remote(self, fn):
+        fake = self
+
+        class Task:
+            def options(self, **options):
+                fake.options.append(options)
+                return self
+
+            def remote(self, *args):
+                fake.in_flight += 1
+                fake.max_in_flight = max(fake.max_in_flight, fake.in_flight)
+                return FakeRef(fn, args)
+
+        return Task()
+
+    def wait(self, refs, num_returns=1):
+        return refs[:num_returns], refs[num_returns:]
+
+    def get(self, ref):
+        fn, args = ref.fn, ref.args
+        self.in_flight -= 1
+        if args[1].experiment in self.lost:
+            raise FakeRayError("the worker died 4 times")
+        return fn(*args)
+
+    def cancel(self, ref, force=False):
+        pass
+
+
+def test_ray_launcher_logic_with_a_fake_ray(tmp_path, monkeypatch):
+    fake = FakeRay(lost=("no_expert",))
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    suite = load_suite(make_suite(tmp_path, steps=200, seeds=1))
+    outcome = run_suite(suite, tmp_path / "ray", launcher="ray")
+    assert isinstance(make_launcher("ray"), RayLauncher)
+    assert [o["num_cpus"] for o in fake.options] == [1, 1] and [o["num_gpus"] for o in fake.options] == [0.0, 0.0]
+    assert all(o["max_retries"] == 3 for o in fake.options) and fake.max_in_flight == 2  # the cluster's 2 CPUs
+    status = {run.experiment: run for run in outcome.runs}
+    assert status["tiny"].status == "done"
+    assert status["no_expert"].status == "failed" and "FakeRayError: the worker died 4 times" in status["no_expert"].error
+    assert figures(tmp_path / "ray", "tiny")["num_timesteps"] == 200  # (same figures as local: the cluster test)
+
+
+# ---------------------------------------------------------------------------------------------- a real cluster
+
+KILLED = """
+env: killing_env:simple_spread
+env_kwargs: {{N: 3, checkpoints: {checkpoints}, marker: {marker}}}
+policy: MlpPolicy
+policy_kwargs: {{hidden_dim: 8}}
+total_timesteps: 600
+algorithm: {{learning_starts: 100, buffer_size: 2000}}
+eval: {{freq: 200, episodes: 2, final_episodes: 2}}
+checkpoint: {{freq: 200}}
+"""
+
+
+@pytest.mark.slow  # a Ray cluster starts (~10 s), then five tiny runs
+def test_ray_cluster_gives_the_local_figures_and_redoes_a_killed_worker(tmp_path, monkeypatch, capsys):
+    ray = pytest.importorskip("ray", reason="needs Ray: pip install 'sb3_qmix[ray]'")
+    runs = tmp_path / "runs"
+    marker = tmp_path / "killed.pid"
+    suite_path = make_suite(tmp_path, steps=400, seeds=1)
+    (tmp_path / "killed.yaml").write_text(KILLED.format(checkpoints=runs / "killed" / "seed_0" / "checkpoints", marker=marker))
+    with open(suite_path, "a") as f:
+        f.write("  - config: killed.yaml\n")
+    # The workers import the killing env from this folder (and sb3_qmix from the tree under test).
+    path = [str(TESTS), str(TESTS.parent), os.environ.get("PYTHONPATH", "")]
+    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in path if p))
+    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1")
+    try:
+        assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--launcher", "ray"]) == 0
+        out = capsys.readouterr().out
+        assert "3 trained, 0 already finished, 0 failed" in out
+        # Run again: everything is finished, nothing is trained.
+        assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--launcher", "ray"]) == 0
+        assert "0 trained, 3 already finished" in capsys.readouterr().out
+    finally:
+        ray.shutdown()
+    # The killed run's worker died after its first checkpoint; Ray ran the task again, which resumed from it.
+    assert marker.is_file() and int(marker.read_text()) != os.getpid()
+    killed = figures(runs, "killed")
+    assert killed["resumed_from"] == [200] and killed["num_timesteps"] == 600
+    # Same seeds, same figures as the local launcher.
+    local = tmp_path / "local"
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(local), "--experiments", "tiny", "no_expert"]) == 0
+    for experiment in ("tiny", "no_expert"):
+        assert figures(runs, experiment) == figures(local, experiment)
+

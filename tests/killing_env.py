@@ -28,7 +28,7 @@ class _KillAfterCheckpoint(BaseParallelWrapper):
 
 
 def simple_spread(N: int = 3, checkpoints: str = "", marker: str = "") -> Any:  # noqa: N803 (mpe2's name)
-    """:return: mpe2's simple_spread_v3 with ``N`` agents, killing its process after the first checkpoint in ``checkpoints``."""
+    """:return: mpe2's simple_spread_v3 with ``N`` agents; it kills its process after the first checkpoint."""
     from mpe2 import simple_spread_v3
 
     return _KillAfterCheckpoint(simple_spread_v3.parallel_env(N=N), checkpoints, marker)

@@ -189,4 +189,3 @@ def test_ray_cluster_gives_the_local_figures_and_redoes_a_killed_worker(tmp_path
     assert main(["benchmark", str(suite_path), "--runs-dir", str(local), "--experiments", "tiny", "no_expert"]) == 0
     for experiment in ("tiny", "no_expert"):
         assert figures(runs, experiment) == figures(local, experiment)
-

@@ -17,9 +17,9 @@ from sb3_qmix.experiments.settings import ExperimentConfig
 from sb3_qmix.experiments.suite import load_suite
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ray_cluster import local_ray_cluster  # noqa: E402
 from test_runner import make_suite  # noqa: E402
 
-TESTS = Path(__file__).resolve().parent
 #: what differs between two runs of the same seed: clocks
 CLOCKS = {"wall_time", "train_time", "finished"}
 
@@ -160,26 +160,19 @@ checkpoint: {{freq: 200}}
 
 @pytest.mark.slow  # a Ray cluster starts (~10 s), then five tiny runs
 def test_ray_cluster_gives_the_local_figures_and_redoes_a_killed_worker(tmp_path, monkeypatch, capsys):
-    ray = pytest.importorskip("ray", reason="needs Ray: pip install 'sb3_qmix[ray]'")
     runs = tmp_path / "runs"
     marker = tmp_path / "killed.pid"
     suite_path = make_suite(tmp_path, steps=400, seeds=1)
     (tmp_path / "killed.yaml").write_text(KILLED.format(checkpoints=runs / "killed" / "seed_0" / "checkpoints", marker=marker))
     with open(suite_path, "a") as f:
         f.write("  - config: killed.yaml\n")
-    # The workers import the killing env from this folder (and sb3_qmix from the tree under test).
-    path = [str(TESTS), str(TESTS.parent), os.environ.get("PYTHONPATH", "")]
-    monkeypatch.setenv("PYTHONPATH", os.pathsep.join(p for p in path if p))
-    ray.init(num_cpus=2, include_dashboard=False, _node_ip_address="127.0.0.1")
-    try:
+    with local_ray_cluster(monkeypatch):  # its workers import the killing env from this folder
         assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--launcher", "ray"]) == 0
         out = capsys.readouterr().out
         assert "3 trained, 0 already finished, 0 failed" in out
         # Run again: everything is finished, nothing is trained.
         assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--launcher", "ray"]) == 0
         assert "0 trained, 3 already finished" in capsys.readouterr().out
-    finally:
-        ray.shutdown()
     # The killed run's worker died after its first checkpoint; Ray ran the task again, which resumed from it.
     assert marker.is_file() and int(marker.read_text()) != os.getpid()
     killed = figures(runs, "killed")

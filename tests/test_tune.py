@@ -10,6 +10,9 @@ import pytest
 from sb3_qmix.cli import main
 from sb3_qmix.experiments.config import ConfigError, load_config
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from ray_cluster import local_ray_cluster  # noqa: E402
+
 optuna = pytest.importorskip("optuna", reason="needs Optuna: pip install 'sb3_qmix[optuna]'")
 
 # 8 VecSimpleSpread worlds x 25-step episodes: 200 env steps per evaluation point.
@@ -167,3 +170,16 @@ def test_interrupted_study_resumes_and_best_config_trains(tmp_path, monkeypatch,
     assert (tmp_path / "train" / "model.zip").is_file()
     assert main(command) == 0  # a finished study: nothing to run
     assert "0 trials run now" in capsys.readouterr().out
+
+
+@pytest.mark.slow  # a Ray cluster starts (~10 s), then two tiny trials
+def test_tune_on_a_ray_cluster(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "study"
+    with local_ray_cluster(monkeypatch):
+        command = ["tune", str(write(tmp_path, startup=2)), "--trials", "2", "--out-dir", str(out), "--launcher", "ray"]
+        assert main(command) == 0
+    assert "2 trials run now (2 complete" in capsys.readouterr().out  # both ran as tasks, at once, reporting to the storage
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{out / 'study.db'}")
+    assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
+    assert all(sorted(t.intermediate_values) == [0, 200, 400] for t in study.trials)
+    assert load_config(out / "best.yaml").tune is None

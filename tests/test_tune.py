@@ -87,6 +87,10 @@ def test_train_and_benchmark_accept_a_config_with_a_tune_block(tmp_path):
     args.total_timesteps = args.seed = args.eval_episodes = args.eval_freq = None
     args.overrides = []
     assert build_config(args).tune is not None
+    from sb3_qmix.experiments.suite import load_suite
+
+    (tmp_path / "suite.yaml").write_text("experiments:\n  - config: tiny.yaml\n")
+    assert load_suite(tmp_path / "suite.yaml").experiments["tiny"].tune is not None
 
 
 # ---------------------------------------------------------------------------------------------- trials

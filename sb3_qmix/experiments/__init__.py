@@ -1,6 +1,6 @@
-"""Experiments: YAML configs, the resumable benchmark runner, evaluation curves, plots and GIFs.
+"""Experiments: YAML configs, the resumable benchmark runner, hyper-parameter search, evaluation curves, plots and GIFs.
 
-The pieces behind ``sb3-qmix train CONFIG``, ``benchmark``, ``plot`` and ``eval``; each works on
+The pieces behind ``sb3-qmix train CONFIG``, ``benchmark``, ``tune``, ``plot`` and ``eval``; each works on
 its own from Python too. Names are imported on first access, so importing the config module
 does not pull in matplotlib or rliable.
 
@@ -22,6 +22,9 @@ _LAZY = {
     "RunCheckpointCallback": "sb3_qmix.experiments.checkpoints",
     "latest_checkpoint": "sb3_qmix.experiments.checkpoints",
     "run_suite": "sb3_qmix.experiments.runner",
+    "make_launcher": "sb3_qmix.experiments.launchers",
+    "TuneSettings": "sb3_qmix.experiments.search_space",
+    "tune": "sb3_qmix.experiments.tuning",
     "make_report": "sb3_qmix.experiments.plotting",
     "UncertaintyGatedPolicy": "sb3_qmix.experiments.rendering",
     "record_episode_gif": "sb3_qmix.experiments.rendering",

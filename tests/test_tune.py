@@ -127,7 +127,7 @@ def test_tune_without_optuna_or_search_space_is_a_clear_error(tmp_path, monkeypa
     assert "pip install 'sb3_qmix[optuna]'" in capsys.readouterr().err
 
 
-@pytest.mark.slow  # four tiny trials and a short training: ~20 s
+@pytest.mark.slow  # four tiny trials and a short training: 30 s here, minutes on a busy machine
 def test_interrupted_study_resumes_and_best_config_trains(tmp_path, monkeypatch, capsys):
     from sb3_qmix.experiments import tuning
 

@@ -839,7 +839,9 @@ class LLMPlanner(BasePlanner):
             env, agent = np.argwhere(~action_mask.any(axis=-1))[0]
             raise PlannerError(f"agent {agent} in env {env} has no available action (all-zero action_mask).")
         n_envs, n_agents, n_actions = action_mask.shape
-        logits = self.score_prompts(self.prompts_for(obs), n_agents, n_actions)
+        # The (n_envs, n_agents, n_actions) logits are tiny: choose on the CPU, where the mask and the
+        # seeded generator live, so a seed draws the same actions whatever device the model runs on.
+        logits = self.score_prompts(self.prompts_for(obs), n_agents, n_actions).float().cpu()
         logits = logits.masked_fill(~torch.as_tensor(action_mask, dtype=torch.bool), float("-inf"))
         if self._deterministic:
             actions = logits.argmax(-1)

@@ -233,19 +233,21 @@ class AttnAgent(AgentNetwork):
         self.id_embed = nn.Linear(n_agents, embed_dim)
         self.encoder = nn.Sequential(*(EntityAttentionBlock(embed_dim, n_heads) for _ in range(n_layers)))
         self.head = nn.Sequential(nn.Linear(embed_dim, hidden_dim), nn.ReLU(), nn.Linear(hidden_dim, n_actions))
-        # Which entity slot each observation feature belongs to (features past the layout: none).
+        # The folded path (:meth:`_folded_features`) reads an augmented observation: the features,
+        # then a constant 1 per entity (its embedding bias) and one for the id token. Each augmented
+        # feature belongs to one token (slot 0: the id token, slot 1 + i: entity i).
         sizes = [size for _, count, size in self.layout for _ in range(count)]
-        slots = [slot for slot, size in enumerate(sizes) for _ in range(size)][:obs_dim]
-        slots += [0] * (obs_dim - len(slots))  # features no entity reads (their folded weights are 0)
-        self.register_buffer("feature_slot", th.tensor(slots, dtype=th.long), persistent=False)
-        membership = F.one_hot(self.feature_slot, self.n_entities).float()  # (obs_dim, n_entities)
-        self.register_buffer("slot_membership", membership, persistent=False)
-        # (n_entities * n_heads, obs_dim * n_heads) 0/1: copies each entity's attention weight onto its
-        # features (a matmul: cheaper than an index_select, and so is its backward).
-        spread = th.kron(membership.T.contiguous(), th.eye(n_heads))
-        self.register_buffer("slot_to_feature", spread, persistent=False)
-        #: use the folded single-block path (:meth:`_folded_features`); False forces the token path
+        slots = [1 + slot for slot, size in enumerate(sizes) for _ in range(size)][:obs_dim]
+        slots += [1] * (obs_dim - len(slots))  # features no entity reads (their folded weights are 0)
+        slots += [1 + slot for slot in range(len(sizes))] + [0]
+        membership = F.one_hot(th.tensor(slots), 1 + len(sizes)).float()  # (obs_dim + n_entities + 1, n_tokens)
+        self.register_buffer("token_membership", membership, persistent=False)
+        # (n_tokens * n_heads, n_aug * n_heads) 0/1: copies each token's attention weight onto its
+        # augmented features (a matmul: cheaper than an index_select, and so is its backward).
+        self.register_buffer("token_to_feature", th.kron(membership.T.contiguous(), th.eye(n_heads)), persistent=False)
+        #: compute with :meth:`_folded_features` (one layer only); False: :meth:`_token_features`
         self.fold = n_layers == 1
+        self._fold_cache: tuple[tuple[int, ...], tuple[th.Tensor, ...]] | None = None
 
     @property
     def n_entities(self) -> int:
@@ -282,57 +284,71 @@ class AttnAgent(AgentNetwork):
             x = block(x, first_only=i == len(self.encoder) - 1)
         return self.head[:-1](x[:, 0]).view(B, self.n_agents, -1)
 
-    def _folded_features(self, obs: th.Tensor) -> th.Tensor:
-        """The one-block encoder with its linear maps folded into the weights: same function, no tokens.
+    def _folded_weights(self) -> tuple[th.Tensor, th.Tensor, th.Tensor]:
+        """Per-agent weights of :meth:`_folded_features`, from the parameters.
 
-        With one block the query and the residual stream are the id token, a constant per agent,
-        and every key and value is a linear map of one entity's raw features. So the attention
-        logits are one ``(obs_dim -> n_entities * n_heads)`` map per agent of the observation, and
-        the attention output is one linear map of the attention-weighted raw features: the
-        per-row work shrinks from ``(1 + n_entities)`` tokens of ``embed_dim`` to a few
-        ``obs_dim``-wide products. The key bias only adds a per-agent, per-head constant to the
-        logits, which the softmax removes. :meth:`_token_features` computes the same values.
-
-        :param obs: ``(B, n_agents, obs_dim)``.
-        :return: ``(B, n_agents, hidden_dim)``.
+        :return: the logit map ``(N, n_aug, n_tokens * H)``, the attention map ``(N, n_aug * H, E)``
+            and its bias ``(N, 1, E)`` (the id-token residual included).
         """
         block: EntityAttentionBlock = self.encoder[0]  # type: ignore[assignment]
-        B, N, D = obs.shape
+        N, D = self.n_agents, self.obs_dim
         H, d = block.n_heads, block.head_dim
-        E, Le = H * d, self.n_entities
-        # Entity embeddings as one (E, D) map of the raw features plus one bias column per entity.
+        E = H * d
         per_slot = [embed for (_, count, _), embed in zip(self.layout, self.embeds, strict=True) for _ in range(count)]
         w_ent = th.cat([embed.weight for embed in per_slot], 1)[:, :D]  # (E, D); zero-padded features drop out
         w_ent = F.pad(w_ent, (0, D - w_ent.shape[1]))  # features past the layout: read by no entity
         b_ent = th.stack([embed.bias for embed in per_slot], 1)  # (E, Le)
         x0 = self.id_embed(self.agent_ids)  # (N, E): the id tokens
+        # token_t = columns[n] @ (token t's augmented features), for the id token and every entity
+        columns = th.cat([w_ent.expand(N, E, D), b_ent.expand(N, *b_ent.shape), x0.unsqueeze(-1)], 2)  # (N, E, n_aug)
         w_q, w_k, w_v = block.qkv.weight.view(3, H, d, E).unbind(0)  # each (H, d, E)
         b_q, b_v = block.qkv.bias.view(3, H, d)[[0, 2]]
-        q = th.einsum("hde,ne->nhd", w_q, x0) + b_q  # (N, H, d)
-        u = th.einsum("nhd,hde->neh", q, w_k) * d**-0.5  # (N, E, H): logit_h(token t) = t . u[n, :, h] + const
-        # Logits of the entity tokens straight from the raw features: (N, D, Le * H) per agent.
-        per_feature = th.einsum("ej,neh->njh", w_ent, u)  # (N, D, H)
-        logit_map = (per_feature.unsqueeze(2) * self.slot_membership.view(1, D, Le, 1)).reshape(N, D, Le * H)
-        logit_bias = th.einsum("el,neh->nlh", b_ent, u)  # (N, Le, H)
-        logits_ent = th.einsum("bnd,ndk->bnk", obs, logit_map).view(B, N, Le, H) + logit_bias
-        logits_id = th.einsum("ne,neh->nh", x0, u).view(1, N, 1, H).expand(B, N, 1, H)
-        p = th.softmax(th.cat([logits_id, logits_ent], dim=2), dim=2)  # (B, N, 1 + Le, H)
-        p_id, p_ent = p[:, :, :1], p[:, :, 1:]
-        # sum_l p_l * token_l = W_ent (p-weighted features) + b_ent p_ent + W_id (p_id * one-hot id) + b_id p_id.
-        weighted = th.cat(
-            [
-                (p_ent.reshape(B, N, Le * H) @ self.slot_to_feature).view(B, N, D, H) * obs.unsqueeze(-1),
-                p_ent,  # (B, N, Le, H)
-                p_id * self.agent_ids.view(1, N, N, 1),  # (B, N, N, H)
-                p_id,  # (B, N, 1, H)
-            ],
-            dim=2,
-        )  # (B, N, K, H)
-        columns = th.cat([w_ent, b_ent, self.id_embed.weight, self.id_embed.bias.unsqueeze(1)], 1)  # (E, K)
-        w_ov = th.einsum("ehd,hdf->hef", block.out.weight.view(E, H, d), w_v)  # (H, E, E): out proj after head h's values
-        w_att = th.einsum("hef,fk->ekh", w_ov, columns).reshape(E, -1)  # (E, K * H)
-        b_att = block.out(b_v.reshape(E))  # the value bias passes through (the weights sum to 1)
-        attended = F.linear(weighted.reshape(B * N, -1), w_att, b_att).view(B, N, E)
-        x = block.norm1(x0 + attended)
+        q = th.einsum("hde,ne->nhd", w_q, x0) + b_q  # (N, H, d): the one query, the id token's
+        u = th.einsum("nhd,hde->neh", q, w_k) * d**-0.5  # (N, E, H): logit_h(token) = token . u[n, :, h] + const
+        per_feature = th.einsum("nej,neh->njh", columns, u)  # (N, n_aug, H)
+        n_tokens = self.token_membership.shape[1]
+        logit_map = (per_feature.unsqueeze(2) * self.token_membership.view(1, -1, n_tokens, 1)).flatten(2)
+        w_ov = th.einsum("ehd,hdf->hef", block.out.weight.view(E, H, d), w_v)  # (H, E, E): out proj of head h's values
+        att_map = th.einsum("hef,nfj->njhe", w_ov, columns).flatten(1, 2)  # (N, n_aug * H, E)
+        # The value bias passes through (the attention weights sum to 1); the id token is the residual.
+        att_bias = (block.out(b_v.reshape(E)) + x0).unsqueeze(1)  # (N, 1, E)
+        return logit_map, att_map, att_bias
+
+    def _cached_folded_weights(self) -> tuple[th.Tensor, ...]:
+        # Without autograd (acting, the target network) the weights change only when a parameter
+        # is written in place (optimizer step, target update), which bumps its version counter.
+        if th.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
+            self._fold_cache = None
+            return self._folded_weights()
+        key = tuple(p._version for p in self.parameters()) + tuple(p.data_ptr() for p in self.parameters())
+        if self._fold_cache is None or self._fold_cache[0] != key:
+            self._fold_cache = (key, self._folded_weights())
+        return self._fold_cache[1]
+
+    def _folded_features(self, obs: th.Tensor) -> th.Tensor:
+        """The one-block encoder with its linear maps folded into the weights: same function, no tokens.
+
+        With one block the query and the residual stream are the id token, a constant per agent,
+        and every key and value is a linear map of one token's features. So the attention logits
+        are one linear map per agent of the observation (with a constant 1 per token for the
+        biases), and the attention output is one linear map of the attention-weighted features:
+        the per-row work shrinks from ``1 + n_entities`` tokens of ``embed_dim`` to a few
+        ``obs_dim``-wide products. The key bias adds a per-agent, per-head constant to the logits,
+        which the softmax removes. :meth:`_token_features` computes the same values.
+
+        :param obs: ``(B, n_agents, obs_dim)``.
+        :return: ``(B, n_agents, hidden_dim)``.
+        """
+        block: EntityAttentionBlock = self.encoder[0]  # type: ignore[assignment]
+        B, N, _ = obs.shape
+        H, n_aug, n_tokens = block.n_heads, *self.token_membership.shape
+        logit_map, att_map, att_bias = self._cached_folded_weights()
+        # Agent-major rows, so each agent's weights apply as one batched matmul.
+        aug = th.cat([obs.transpose(0, 1), obs.new_ones(N, B, n_tokens)], dim=2)  # (N, B, n_aug)
+        logits = th.bmm(aug, logit_map).view(N, B, n_tokens, H)
+        p = th.softmax(logits, dim=2).view(N, B, n_tokens * H)  # attention over the tokens, per head
+        weighted = (p @ self.token_to_feature).view(N, B, n_aug, H) * aug.unsqueeze(-1)  # (N, B, n_aug, H)
+        x = th.baddbmm(att_bias, weighted.view(N, B, n_aug * H), att_map).transpose(0, 1)  # (B, N, E)
+        x = block.norm1(x)
         x = block.norm2(x + block.ff(x))
         return self.head[:-1](x)

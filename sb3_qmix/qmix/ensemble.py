@@ -197,7 +197,7 @@ def clip_grad_norm_per_member_(parameters: list[nn.Parameter], max_norm: float) 
     """
     grads = [p.grad for p in parameters if p.grad is not None]
     if not grads:
-        return th.zeros(0)
+        return th.zeros(0, device=parameters[0].device if parameters else None)
     norms = th.stack([g.flatten(1).norm(dim=1) for g in grads]).norm(dim=0)  # (K,)
     scale = (max_norm / (norms + 1e-6)).clamp(max=1.0)
     for g in grads:

@@ -111,7 +111,8 @@ def main() -> None:
     print(f"AttnAgent forward+backward, batch {tuple(x.shape)}, {args.threads} thread(s), best of {args.repeats}, CPU ms")
     print("| variant | forward + backward | forward without autograd |\n|---|---|---|")
     for name, net in variants:
-        print(f"| {name} | {timed(lambda net=net: step(net), args.repeats):.2f} | {timed(lambda net=net: no_grad(net), args.repeats):.2f} |")
+        with_grad, without = timed(lambda net=net: step(net), args.repeats), timed(lambda net=net: no_grad(net), args.repeats)
+        print(f"| {name} | {with_grad:.2f} | {without:.2f} |")
     for name, gap in gaps.items():
         print(f"max |Q(shipped) - Q({name})| = {gap:.2e} (same weights)")
 

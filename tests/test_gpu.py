@@ -103,7 +103,8 @@ def test_llm_planner_in_bf16_on_cuda():
     assert greedy.shape == (3, 2)
     np.testing.assert_array_equal(greedy, logits.argmax(-1))
     # Sampling draws from the planner's seeded CPU generator: the same seed, the same actions.
-    draws = [LLMPlanner(model, tokenizer, device="cuda", dtype="bfloat16", seed=7).predict(obs, deterministic=False)[0] for _ in range(2)]
+    planners = [LLMPlanner(model, tokenizer, device="cuda", dtype="bfloat16", seed=7) for _ in range(2)]
+    draws = [p.predict(obs, deterministic=False)[0] for p in planners]
     np.testing.assert_array_equal(draws[0], draws[1])
     # bf16 on the GPU stays close to float32 on the CPU (the same seeded weights, a separate copy:
     # a ready model is moved and cast in place).

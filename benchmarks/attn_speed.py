@@ -2,6 +2,7 @@
 
     python benchmarks/attn_speed.py                       # 30k env steps per run, 3 rounds
     python benchmarks/attn_speed.py --variants MlpPolicy AttnPolicy AttnPolicy:tokens --rounds 5
+    python benchmarks/attn_speed.py --variants AttnPolicy:tokens --rounds 1 --profile   # torch.profiler table
 
 Each variant trains ``QMIX(policy, "simple_spread_v3", seed=0)`` (VecSimpleSpread x 8, every
 other argument at its default) for ``--total-timesteps`` env steps, updates included; the
@@ -60,6 +61,7 @@ def main() -> None:
     parser.add_argument("--grad-steps", type=int, default=40, help="gradient steps timed on each trained model")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--profile", action="store_true", help="print torch.profiler's op table of 10 gradient steps")
     args = parser.parse_args()
     th.set_num_threads(args.threads)
 
@@ -77,6 +79,13 @@ def main() -> None:
             rates[variant].append(rate)
             cpu_rates[variant].append(cpu_rate)
             step_ms[variant].append(ms)
+            if args.profile:
+                from torch.profiler import profile
+
+                with profile() as prof:
+                    model.train(10, model.batch_size)
+                print(variant)
+                print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
             row = dict(round=round_, variant=variant, steps_per_s=round(rate), steps_per_cpu_s=round(cpu_rate),
                        grad_step_cpu_ms=round(ms, 2), load=round(os.getloadavg()[0], 2))
             print(json.dumps(row), flush=True)

@@ -206,7 +206,8 @@ class AttnAgent(AgentNetwork):
     communication) has its own linear embedding; a learned token built from the one-hot agent
     id is prepended, the tokens go through a Transformer encoder, and the id token's output
     feeds the Q head. Attention is over the entities of one agent at one step: never across
-    agents, envs, time or minibatch rows.
+    agents, envs, time or minibatch rows. With one layer (the default) the block runs folded into
+    per-agent weights (:meth:`_folded_features`): the same function, without materialising tokens.
 
     :param entity_layout: groups ``(name, count, size)``; fixed-size chunks when ``None``.
     :param embed_dim: token width.

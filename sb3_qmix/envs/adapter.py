@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import warnings
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -12,21 +14,75 @@ from pettingzoo.utils.env import AECEnv, ParallelEnv
 from sb3_qmix.envs.entities import EntityLayout, find_entity_layout
 
 NO_OP = 0  # the action a departed agent is left with; PettingZoo's MPE and most grid envs use 0
-_EPISODE_LIMIT_ATTRS = ("max_cycles", "max_steps", "max_episode_steps", "episode_limit")
+_EPISODE_LIMIT_ATTRS = (
+    "max_cycles", "max_steps", "max_episode_steps", "_max_episode_steps", "episode_limit", "max_episode_length",
+    "time_limit",
+)  # fmt: skip
+_INNER_ENV_ATTRS = ("unwrapped", "env", "par_env", "parallel_env", "aec_env", "_env")  # where wrapped envs live
+_CONFIG_ATTRS = ("config", "grid_config", "env_config", "cfg", "spec")  # objects or dicts holding settings
+
+
+def _limit_of(obj: Any) -> int | None:
+    for attr in _EPISODE_LIMIT_ATTRS:
+        value = obj.get(attr) if isinstance(obj, dict) else getattr(obj, attr, None)
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value > 0:
+            return int(value)
+    return None
 
 
 def find_episode_limit(parallel_env: Any) -> int | None:
-    """The env's time limit, read from common attribute names on it or its unwrapped env.
+    """The env's time limit, read from whatever it exposes.
 
-    :param parallel_env: a PettingZoo env.
+    Looks, on the env and the envs it wraps (``unwrapped``, ``env``, ``par_env``, ...), for
+    ``max_cycles``, ``max_steps``, ``max_episode_steps`` (also on a gymnasium ``spec``),
+    ``episode_limit`` and similar names, then in config objects or dicts (``config``,
+    ``grid_config``, ``env_config``, e.g. POGEMA's ``grid_config.max_episode_steps``).
+
+    :param parallel_env: a PettingZoo env or a look-alike.
     :return: the limit in steps, or ``None`` when the env declares none.
     """
-    for obj in (parallel_env, getattr(parallel_env, "unwrapped", None)):
-        for attr in _EPISODE_LIMIT_ATTRS:
-            value = getattr(obj, attr, None)
-            if isinstance(value, (int, np.integer)) and value > 0:
-                return int(value)
+    seen: set[int] = set()
+    layer, layers = [parallel_env], []
+    for _ in range(4):  # breadth-first over wrapper layers: the outermost declaration wins
+        nxt = []
+        for obj in layer:
+            if obj is None or id(obj) in seen or isinstance(obj, (int, float, str)):
+                continue
+            seen.add(id(obj))
+            layers.append(obj)
+            nxt.extend(getattr(obj, attr, None) for attr in _INNER_ENV_ATTRS)
+        layer = nxt
+    for obj in layers:
+        limit = _limit_of(obj)
+        if limit is not None:
+            return limit
+    for obj in layers:
+        for attr in _CONFIG_ATTRS:
+            config = getattr(obj, attr, None)
+            if config is not None and not callable(config):
+                limit = _limit_of(config)
+                if limit is not None:
+                    return limit
     return None
+
+
+def is_parallel_env(env: Any) -> bool:
+    """Whether ``env`` is a PettingZoo ``ParallelEnv`` or has its interface without subclassing it.
+
+    Look-alikes (e.g. POGEMA's ``PogemaParallel``) need ``possible_agents``, ``reset``, ``step`` and
+    the per-agent ``observation_space(agent)`` / ``action_space(agent)`` methods; AEC envs are not.
+
+    :param env: any object.
+    :return: True for a ParallelEnv or a look-alike.
+    """
+    if isinstance(env, ParallelEnv):
+        return True
+    if isinstance(env, (AECEnv, gym.Env, type)) or hasattr(env, "agent_selection"):
+        return False
+    return (
+        hasattr(env, "possible_agents")
+        and all(callable(getattr(env, name, None)) for name in ("reset", "step", "observation_space", "action_space"))
+    )
 
 
 class ParallelEnvAdapter(gym.Env):
@@ -48,6 +104,8 @@ class ParallelEnvAdapter(gym.Env):
     :param reward_aggregation: ``"sum"`` (default) or ``"mean"`` of the live agents' rewards.
     :param entity_layout: how each agent's observation splits into entities (for ``AttnPolicy``);
         looked up from the env's name when omitted.
+    :param check_seeding: on the first ``reset`` with a seed, reset twice with that seed and warn
+        when the observations differ (the env ignores ``reset(seed=...)``, so runs are not reproducible).
     """
 
     metadata = {"render_modes": ["human", "rgb_array"]}
@@ -57,6 +115,7 @@ class ParallelEnvAdapter(gym.Env):
         parallel_env: ParallelEnv,
         reward_aggregation: str = "sum",
         entity_layout: EntityLayout | None = None,
+        check_seeding: bool = True,
     ) -> None:
         super().__init__()
         if isinstance(parallel_env, AECEnv):
@@ -65,10 +124,12 @@ class ParallelEnvAdapter(gym.Env):
                 f"({type(parallel_env).__name__}). Fix: use the module's `parallel_env()` constructor, "
                 "or convert with `pettingzoo.utils.conversions.aec_to_parallel(env)`."
             )
-        if not isinstance(parallel_env, ParallelEnv) and not hasattr(parallel_env, "possible_agents"):
+        if not is_parallel_env(parallel_env):
             raise TypeError(
                 f"ParallelEnvAdapter needs a PettingZoo ParallelEnv, got {type(parallel_env).__name__}. "
-                "Fix: pass e.g. `mpe2.simple_spread_v3.parallel_env()`."
+                "Fix: pass e.g. `mpe2.simple_spread_v3.parallel_env()`, an object with its interface "
+                "(possible_agents, reset, step, observation_space(agent), action_space(agent)), or build a "
+                "gymnasium multi-agent env with make_ma_vec_env('module:gym_id')."
             )
         if reward_aggregation not in ("sum", "mean"):
             raise ValueError(f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}.")
@@ -108,7 +169,7 @@ class ParallelEnvAdapter(gym.Env):
         # mpe2's state() is by definition the concatenation of all agents' observations and costs
         # as much as observing them again (a third of the env's step time): rebuild it from them.
         self._state_is_concat = (
-            type(parallel_env.unwrapped).__module__.startswith("mpe2.")
+            type(getattr(parallel_env, "unwrapped", parallel_env)).__module__.startswith("mpe2.")
             and not self.heterogeneous
             and self._state_dim == self.n_agents * self.obs_dim
         )
@@ -130,6 +191,8 @@ class ParallelEnvAdapter(gym.Env):
         self.entity_layout = entity_layout or find_entity_layout(parallel_env, self.obs_dim, self.n_agents)
         self._live: list[bool] = [False] * self.n_agents
         self._terminated: list[bool] = [False] * self.n_agents
+        self.check_seeding = check_seeding
+        self.ignores_seed: bool | None = None  # set by the first seeded reset when check_seeding
 
     # ------------------------------------------------------------------ helpers
     def _agent_obs(self, agent_index: int, raw: Any) -> tuple[np.ndarray, np.ndarray]:
@@ -174,6 +237,24 @@ class ParallelEnvAdapter(gym.Env):
         """
         super().reset(seed=seed)
         raw_obs, infos = self.parallel_env.reset(seed=seed, options=options)
+        if seed is not None and self.check_seeding and self.ignores_seed is None:
+            first = self._start(raw_obs)
+            raw_obs, infos = self.parallel_env.reset(seed=seed, options=options)
+            second = self._start(raw_obs)
+            self.ignores_seed = not all(np.array_equal(first[k], second[k]) for k in ("obs", "state"))
+            if self.ignores_seed:
+                warnings.warn(
+                    f"{type(self.parallel_env).__name__} ignores reset(seed=...): two resets with seed {seed} gave "
+                    "different observations, so runs with this env are not reproducible (and re-seeded evaluations "
+                    "do not replay the same episodes). Fix: make the env's reset(seed=...) seed its random "
+                    "generator and depend on nothing else (e.g. not on the previous episode).",
+                    stacklevel=2,
+                )
+            return second, {"agent_infos": infos}
+        return self._start(raw_obs), {"agent_infos": infos}
+
+    def _start(self, raw_obs: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Check the agent set after a reset and pack the first observation."""
         agents = list(self.parallel_env.agents)
         if set(agents) != set(self.possible_agents):
             raise ValueError(
@@ -183,7 +264,7 @@ class ParallelEnvAdapter(gym.Env):
             )
         self._live = [True] * self.n_agents
         self._terminated = [False] * self.n_agents
-        return self._pack(raw_obs), {"agent_infos": infos}
+        return self._pack(raw_obs)
 
     def step(self, action: np.ndarray) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
         """Step all live agents with one joint action.

@@ -12,7 +12,8 @@ from pettingzoo.utils.env import AECEnv, ParallelEnv
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
-from sb3_qmix.envs.adapter import ParallelEnvAdapter
+from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
+from sb3_qmix.envs.gymma import gymma_factory
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
 EnvSpec = str | Callable[..., ParallelEnv] | ParallelEnv
@@ -41,26 +42,50 @@ def _import_factory(path: str) -> Callable[..., Any]:
         ) from exc
 
 
+def _importable(module: str) -> bool:
+    try:
+        importlib.import_module(module)
+    except ImportError:
+        return False
+    return True
+
+
 def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
     """Turn an env name or import path into a callable that builds the PettingZoo env.
 
     :param env: an mpe2 module name (``"simple_spread_v3"``), a built-in name (``"two_step_v0"``),
-        a ``"package.module:factory"`` path, or a callable.
+        a ``"package.module:factory"`` path, a gymnasium multi-agent env as ``"module:gym_id"``
+        (EPyMARL's convention, e.g. ``"rware:rware-tiny-2ag-v2"``; see :mod:`sb3_qmix.envs.gymma`),
+        or a callable.
     :return: a callable taking the env kwargs.
     """
-    if callable(env):
+    if callable(env) and not is_parallel_env(env):
         return env
     if not isinstance(env, str):
-        raise TypeError(f"env must be a name, an import path or a callable, got {type(env).__name__}.")
+        raise TypeError(
+            f"env must be a name, an import path, a callable or a ParallelEnv, got {type(env).__name__}. "
+            "Fix: pass e.g. 'simple_spread_v3', 'rware:rware-tiny-2ag-v2' or an object with the ParallelEnv "
+            "interface (possible_agents, reset, step, observation_space(agent), action_space(agent))."
+        )
     if ":" in env:
-        return _import_factory(env)
+        module, _, attr = env.partition(":")
+        if attr.isidentifier() and _importable(module) and hasattr(importlib.import_module(module), attr):
+            return _import_factory(env)
+        factory = gymma_factory(env)
+        if factory is not None:
+            return factory
+        return _import_factory(env)  # raises, naming the missing factory
     if env in BUILTIN_ENVS:
         return _import_factory(BUILTIN_ENVS[env])
     names = _mpe2_names()
     if env not in names:
+        factory = gymma_factory(env)  # an already registered gymnasium id
+        if factory is not None:
+            return factory
         raise ValueError(
             f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + names}. "
-            "Fix: use one of them, a 'package.module:factory' path, or pass a callable returning a ParallelEnv."
+            "Fix: use one of them, a 'package.module:factory' path, 'module:gym_id' for a gymnasium "
+            "multi-agent env (e.g. 'rware:rware-tiny-2ag-v2'), or pass a callable returning a ParallelEnv."
         )
     module = importlib.import_module(f"mpe2.{env}")
     return module.parallel_env
@@ -73,7 +98,7 @@ def make_parallel_env(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) ->
     :param env_kwargs: keyword arguments for the factory.
     :return: the env.
     """
-    parallel = env if isinstance(env, (ParallelEnv, AECEnv)) else env_factory(env)(**(env_kwargs or {}))
+    parallel = env if is_parallel_env(env) or isinstance(env, AECEnv) else env_factory(env)(**(env_kwargs or {}))
     if isinstance(parallel, AECEnv):
         raise TypeError(
             f"{type(parallel).__name__} is an AEC env; QMIX needs a ParallelEnv. Fix: use the module's "
@@ -97,8 +122,9 @@ def make_ma_vec_env(
 
     Each slot is one whole multi-agent env wrapped in SB3's ``Monitor`` (team return and length).
 
-    :param env: an mpe2 module name, a built-in name, ``"package.module:factory"``, or a callable
-        returning a ``ParallelEnv``.
+    :param env: an mpe2 module name, a built-in name, ``"package.module:factory"``, ``"module:gym_id"``
+        (a gymnasium multi-agent env, e.g. ``"lbforaging:Foraging-8x8-2p-2f-coop-v3"``), a callable
+        returning a ``ParallelEnv``, or one env with the ``ParallelEnv`` interface.
     :param n_envs: number of envs stepped together.
     :param seed: seed of the first env; env ``i`` gets ``seed + i``.
     :param env_kwargs: keyword arguments for the env factory (e.g. ``dict(N=3, max_cycles=25)``).
@@ -124,9 +150,10 @@ def make_ma_vec_env(
             raise ValueError("VecSimpleSpread has discrete actions only. Fix: drop continuous_actions=True.")
         vec = VecSimpleSpread(n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, **kwargs)
         return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
-    if isinstance(env, (ParallelEnv, AECEnv)) and n_envs > 1:
+    ready = is_parallel_env(env) or isinstance(env, AECEnv)
+    if ready and n_envs > 1:
         raise ValueError("A ready env instance can fill only one slot. Fix: pass its name or factory for n_envs > 1.")
-    factory = env if isinstance(env, (ParallelEnv, AECEnv)) else env_factory(env)
+    factory = env if ready else env_factory(env)
     # Build one env now so bad specs fail here with a clear message, not in a subprocess.
     first = ParallelEnvAdapter(make_parallel_env(factory, env_kwargs), reward_aggregation=reward_aggregation)
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import pathlib
+import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
@@ -21,7 +22,7 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
-from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
+from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.make import make_ma_vec_env
 from sb3_qmix.qmix.ensemble import MixerEnsemble
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
@@ -37,7 +38,7 @@ DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when QMIX builds VecSimpleS
 
 
 def _is_pettingzoo(env: Any) -> bool:
-    return isinstance(env, (ParallelEnv, AECEnv))
+    return isinstance(env, AECEnv) or is_parallel_env(env)  # look-alikes of ParallelEnv too
 
 
 class QMIX(OffPolicyAlgorithm):
@@ -257,7 +258,15 @@ class QMIX(OffPolicyAlgorithm):
                 "Fix: remove VecNormalize; QMIX(normalize_reward=True) scales rewards itself."
             )
         if self.max_episode_length is None:
-            self.max_episode_length = self._env_attr("max_episode_length") or DEFAULT_EPISODE_LENGTH
+            self.max_episode_length = self._env_attr("max_episode_length")
+            if not self.max_episode_length:
+                warnings.warn(
+                    f"The env declares no time limit (no max_cycles, max_steps, max_episode_steps, spec or config "
+                    f"entry), so QMIX's episode slots hold {DEFAULT_EPISODE_LENGTH} steps. Fix: pass "
+                    "QMIX(max_episode_length=...) with the env's episode length.",
+                    stacklevel=2,
+                )
+                self.max_episode_length = DEFAULT_EPISODE_LENGTH
         if self.agent_names is None:
             self.agent_names = self._env_attr("possible_agents")
         if issubclass(self.policy_class, AttnPolicy) and "entity_layout" not in self.policy_kwargs:

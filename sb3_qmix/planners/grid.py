@@ -1,0 +1,242 @@
+"""Shared parts of the grid-world experts (RWARE, LBF): the ``predict`` wrapper and space-time A*.
+
+Grid experts read the adapter's global ``state`` (see :mod:`sb3_qmix.envs.grid_states`): in
+RWARE an agent observes only the 3x3 cells around it, which does not say where the requested
+shelves are, so no competent expert can work from the observations alone.
+"""
+
+from __future__ import annotations
+
+import heapq
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from sb3_qmix.planners.base import check_actions
+from sb3_qmix.planners.tasks import TaskAdapter, TaskLike, get_task
+
+
+@dataclass(frozen=True)
+class GridActions:
+    """The discrete actions of a grid world (what ``predict`` checks masks against).
+
+    :param names: action names in index order
+    """
+
+    names: tuple[str, ...]
+
+    @property
+    def n_actions(self) -> int:
+        """:return: number of discrete actions"""
+        return len(self.names)
+
+
+class GridTask(TaskAdapter):
+    """A task adapter that reads one env's global state vector instead of the observations.
+
+    :param actions: the env's actions
+    """
+
+    def __init__(self, actions: GridActions) -> None:
+        super().__init__()
+        self.dynamics = actions  # type: ignore[assignment]  # BasePlanner-style code reads dynamics.n_actions
+
+    def parse(self, obs: np.ndarray) -> Any:
+        """Grid tasks need the global state; see :meth:`parse_state`.
+
+        :raises TypeError: always
+        """
+        raise TypeError(
+            f"the {self.name} task reads the adapter's global state, not the observations: call "
+            "parse_state(state, n_agents), or pass the whole Dict observation to a grid planner's predict."
+        )
+
+    @abstractmethod
+    def parse_state(self, state: np.ndarray, n_agents: int) -> Any:
+        """Read one env's world from its global state vector.
+
+        :param state: the adapter's ``state`` of one env, shape ``(state_dim,)``
+        :param n_agents: number of agents
+        :return: the task's world view
+        """
+
+
+class GridPlanner(ABC):
+    """Base of the grid experts: SB3-style ``predict`` over the adapter's Dict observation.
+
+    Subclasses implement :meth:`plan_env` for one env's global state; ``predict`` loops over the
+    batch and checks that every action is available. Planners keep no memory between calls (each
+    call replans from the state), so any subset of envs can be handed over at any step.
+
+    :param task: the task adapter, its registered name, or an env to look it up from
+    :param task_class: the adapter class this planner needs
+    """
+
+    def __init__(self, task: TaskLike, task_class: type[GridTask]) -> None:
+        self.task = get_task(task)
+        if not isinstance(self.task, task_class):
+            raise TypeError(
+                f"{type(self).__name__} needs a {task_class.__name__} task, got {type(self.task).__name__} "
+                f"({self.task.name!r}). Fix: use the planner made for that env."
+            )
+
+    def predict(
+        self,
+        observation: Mapping[str, np.ndarray],
+        state: Any = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = True,
+    ) -> tuple[np.ndarray, Any]:
+        """Choose joint actions.
+
+        :param observation: the adapter's Dict with ``"state"`` and ``"action_mask"`` (all actions
+            available when missing), batched over envs or for one env
+        :param state: planner memory; returned unchanged (these planners replan every call)
+        :param episode_start: unused, for SB3 compatibility
+        :param deterministic: unused, the planners are deterministic
+        :return: actions ``(n_envs, n_agents)`` int64, or ``(n_agents,)`` for an unbatched input, and ``state``
+        """
+        if "state" not in observation:
+            raise ValueError(
+                f"{type(self).__name__} reads the global 'state' of the adapter's Dict observation "
+                f"(got keys {sorted(observation)}). Fix: pass the whole observation of make_ma_vec_env's env."
+            )
+        states = np.asarray(observation["state"], dtype=np.float32)
+        obs = observation.get("obs")
+        batched = states.ndim == 2
+        if not batched:
+            states = states[None]
+        mask = observation.get("action_mask")
+        n_actions = self.task.dynamics.n_actions
+        if mask is not None:
+            mask = np.asarray(mask)
+            mask = mask if batched else mask[None]
+            n_agents = mask.shape[1]
+        elif obs is not None:
+            n_agents = np.asarray(obs).shape[-2]
+            mask = np.ones((states.shape[0], n_agents, n_actions), dtype=np.int8)
+        else:
+            raise ValueError("the observation needs 'action_mask' or 'obs' to tell the number of agents.")
+        if mask.shape[0] != states.shape[0] or mask.shape[-1] != n_actions:
+            raise ValueError(f"action_mask of shape {mask.shape} does not fit {states.shape[0]} envs of {n_actions} actions.")
+        actions = np.stack([self.plan_env(states[e], mask[e])[0] for e in range(states.shape[0])]).astype(np.int64)
+        # an action the env's mask forbids falls back to the first available one (e.g. no-op)
+        ok = np.take_along_axis(mask, actions[..., None], axis=-1)[..., 0].astype(bool)
+        actions = np.where(ok, actions, mask.argmax(axis=-1))
+        check_actions(actions, mask)
+        return (actions if batched else actions[0]), state
+
+    @abstractmethod
+    def plan_env(self, state: np.ndarray, action_mask: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:
+        """Plan one env.
+
+        :param state: its global state, shape ``(state_dim,)``
+        :param action_mask: its action mask, shape ``(n_agents, n_actions)``
+        :return: actions ``(n_agents,)`` and a dict describing the plan (targets, roles, paths)
+        """
+
+
+def spacetime_astar(
+    start: int,
+    successors: Callable[[int, int], Iterable[int]],
+    heuristic: Callable[[int], float],
+    is_goal: Callable[[int, int], bool],
+    horizon: int,
+    max_expansions: int,
+) -> tuple[list[int], bool]:
+    """A* over (node, time) with unit step costs; waiting is whatever ``successors`` allows.
+
+    Written here rather than taken from a library: grid A* libraries have no time axis for the
+    reservations of agents planned earlier. Time stops advancing at ``horizon`` (later ticks look
+    like the last one), which bounds the search.
+
+    :param start: start node at tick 0
+    :param successors: ``successors(node, t)`` -> nodes reachable at tick ``t + 1`` (reservations applied)
+    :param heuristic: admissible steps-to-goal estimate; ``inf`` prunes a node
+    :param is_goal: ``is_goal(node, t)``: the search may stop there
+    :param horizon: last tick with its own reservations
+    :param max_expansions: node budget; when spent, the path to the expanded node closest to the goal
+    :return: the nodes at ticks 0, 1, ..., and whether it reached a goal
+    """
+    h0 = heuristic(start)
+    heap: list[tuple[float, float, int, int]] = [(h0, h0, 0, start)]
+    parent: dict[tuple[int, int], tuple[int, int] | None] = {(0, start): None}
+    closed: set[tuple[int, int]] = set()
+    best, best_rank = (0, start), (h0, 0)
+    found = False
+    expansions = 0
+    while heap and expansions < max_expansions:
+        _, h, t, node = heapq.heappop(heap)
+        key = (t, node)
+        if key in closed:
+            continue
+        closed.add(key)
+        if is_goal(node, t):
+            best, found = key, True
+            break
+        if (h, t) < best_rank:
+            best, best_rank = key, (h, t)
+        expansions += 1
+        nt = t + 1 if t < horizon else horizon
+        for nxt in successors(node, t):
+            nk = (nt, nxt)
+            if nk in parent:
+                continue
+            hn = heuristic(nxt)
+            if hn == float("inf"):
+                continue
+            parent[nk] = key
+            heapq.heappush(heap, (nt + hn, hn, nt, nxt))
+    path = []
+    key: tuple[int, int] | None = best
+    while key is not None:
+        path.append(key[1])
+        key = parent[key]
+    return path[::-1], found
+
+
+class Reservations:
+    """Cells taken per tick by agents planned earlier (vertex and swap reservations).
+
+    :param n_cells: number of grid cells
+    :param horizon: ticks past this one count as this one
+    """
+
+    def __init__(self, n_cells: int, horizon: int) -> None:
+        self.n_cells, self.horizon = n_cells, horizon
+        self.vertex: set[int] = set()
+        self.edge: set[int] = set()
+        self.last: dict[int, int] = {}  # cell -> last tick it is reserved
+
+    def _t(self, t: int) -> int:
+        return t if t < self.horizon else self.horizon
+
+    def take(self, cell: int, t: int) -> None:
+        """Reserve ``cell`` at tick ``t``."""
+        t = self._t(t)
+        self.vertex.add(t * self.n_cells + cell)
+        self.last[cell] = max(self.last.get(cell, -1), t)
+
+    def take_path(self, cells: list[int], hold: int) -> None:
+        """Reserve a path (cells at ticks 0, 1, ...) and its end for ``hold`` more ticks."""
+        for t, cell in enumerate(cells):
+            self.take(cell, t)
+            if t and cells[t - 1] != cell:
+                self.edge.add((self._t(t - 1) * self.n_cells + cells[t - 1]) * self.n_cells + cell)
+        for k in range(1, hold + 1):
+            self.take(cells[-1], len(cells) - 1 + k)
+
+    def free(self, cell: int, t: int) -> bool:
+        """:return: whether ``cell`` is free at tick ``t``."""
+        return self._t(t) * self.n_cells + cell not in self.vertex
+
+    def swap(self, src: int, dst: int, t: int) -> bool:
+        """:return: whether someone moves ``dst -> src`` between ticks ``t`` and ``t + 1``."""
+        return (self._t(t) * self.n_cells + dst) * self.n_cells + src in self.edge
+
+    def settled(self, cell: int, t: int) -> bool:
+        """:return: whether nobody needs ``cell`` from tick ``t`` on (an agent may stay there)."""
+        return self.last.get(cell, -1) < self._t(t)

@@ -176,7 +176,8 @@ class LookAlike:
         self._t += 1
         cut = self._t >= 7
         obs = self._obs()
-        out = obs, {a: 1.0 for a in self.agents}, {a: False for a in self.agents}, {a: cut for a in self.agents}, {a: {} for a in self.agents}
+        agents = self.agents
+        out = obs, {a: 1.0 for a in agents}, {a: False for a in agents}, {a: cut for a in agents}, {a: {} for a in agents}
         if cut:
             self.agents = []
         return out

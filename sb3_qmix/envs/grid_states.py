@@ -64,9 +64,10 @@ def rware_layout(state: np.ndarray, n_agents: int) -> tuple[int, int, np.ndarray
         raise ValueError(f"an RWARE state has at least {RWARE_HEADER} entries, got {state.size}.")
     n_rows, n_cols = int(round(float(state[0]))), int(round(float(state[1])))
     if n_rows < 1 or n_cols < 1 or state.size != rware_state_dim(n_agents, n_rows, n_cols):
+        need = rware_state_dim(n_agents, max(n_rows, 0), max(n_cols, 0))
         raise ValueError(
             f"state of length {state.size} is not an RWARE global state of {n_agents} agents "
-            f"(header says a {n_rows}x{n_cols} grid, which needs {rware_state_dim(n_agents, max(n_rows, 0), max(n_cols, 0))}). "
+            f"(header says a {n_rows}x{n_cols} grid, which needs {need}). "
             "Fix: build the env with make_ma_vec_env('rware:...') so the adapter exposes this state."
         )
     agents = state[RWARE_HEADER : RWARE_HEADER + RWARE_PER_AGENT * n_agents].reshape(n_agents, RWARE_PER_AGENT)
@@ -99,7 +100,7 @@ def lbf_state(env: Any) -> np.ndarray:
     out[0], out[1] = field.shape
     food = out[LBF_HEADER : LBF_HEADER + 3 * env.max_num_food].reshape(env.max_num_food, 3)
     food[:] = (-1, -1, 0)
-    for k, (row, col) in enumerate(zip(*np.nonzero(field))):
+    for k, (row, col) in enumerate(zip(*np.nonzero(field), strict=False)):
         if k < env.max_num_food:
             food[k] = row, col, field[row, col]
     players = out[LBF_HEADER + 3 * env.max_num_food :].reshape(len(env.players), 3)

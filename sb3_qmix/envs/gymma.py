@@ -144,8 +144,8 @@ class GymmaParallelEnv(ParallelEnv):
         self.family = type(unwrapped).__module__.split(".")[0]
         self.possible_agents = [f"agent_{i}" for i in range(len(act_space.spaces))]
         self.agents: list[str] = []
-        self._obs_spaces = dict(zip(self.possible_agents, obs_space.spaces))
-        self._act_spaces = dict(zip(self.possible_agents, act_space.spaces))
+        self._obs_spaces = dict(zip(self.possible_agents, obs_space.spaces, strict=False))
+        self._act_spaces = dict(zip(self.possible_agents, act_space.spaces, strict=False))
         spec = getattr(env, "spec", None)
         self.metadata = {
             **dict(getattr(unwrapped, "metadata", {}) or {}),
@@ -189,7 +189,7 @@ class GymmaParallelEnv(ParallelEnv):
             self._before_reset(self.env.unwrapped)
         obs, info = self.env.reset(seed=seed, options=options)
         self.agents = list(self.possible_agents)
-        return dict(zip(self.agents, obs)), {agent: dict(info) for agent in self.agents}
+        return dict(zip(self.agents, obs, strict=False)), {agent: dict(info) for agent in self.agents}
 
     def step(self, actions: dict[str, Any]) -> tuple[dict, dict, dict, dict, dict]:
         """Step all agents (a missing agent takes action 0).
@@ -205,8 +205,8 @@ class GymmaParallelEnv(ParallelEnv):
         terminated = done and not truncated
         agents = self.agents
         out = (
-            dict(zip(agents, obs)),
-            {agent: float(r) for agent, r in zip(agents, rewards)},
+            dict(zip(agents, obs, strict=False)),
+            {agent: float(r) for agent, r in zip(agents, rewards, strict=False)},
             {agent: terminated for agent in agents},
             {agent: truncated for agent in agents},
             {agent: dict(info) for agent in agents},

@@ -9,8 +9,11 @@ from typing import Any
 from sb3_qmix.planners.astar import AStarPlanner
 from sb3_qmix.planners.base import BasePlanner, check_actions, masked_argmin
 from sb3_qmix.planners.greedy import HungarianPlanner, hungarian_assignment
+from sb3_qmix.planners.grid import GridPlanner, GridTask
+from sb3_qmix.planners.lbf import LbfPlanner, LbfTask
 from sb3_qmix.planners.prompts import AnswerParseError, ConversationTemplate, PlannerError, PlanningPrompt, Prompt
 from sb3_qmix.planners.random import RandomPlanner
+from sb3_qmix.planners.rware import RwarePlanner, RwareTask
 from sb3_qmix.planners.server import OpenAIPlanner
 from sb3_qmix.planners.tasks import (
     PointMassDynamics,
@@ -37,14 +40,20 @@ __all__ = [
     "AnswerParseError",
     "BasePlanner",
     "ConversationTemplate",
+    "GridPlanner",
+    "GridTask",
     "HungarianPlanner",
     "LLMPlanner",
+    "LbfPlanner",
+    "LbfTask",
     "OpenAIPlanner",
     "PlannerError",
     "PlanningPrompt",
     "PointMassDynamics",
     "Prompt",
     "RandomPlanner",
+    "RwarePlanner",
+    "RwareTask",
     "SimpleSpreadTask",
     "TaskAdapter",
     "WorldView",

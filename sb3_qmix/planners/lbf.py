@@ -187,7 +187,10 @@ class LbfPlanner(GridPlanner):
         if n_food**n <= self.max_allocations:
             candidates = itertools.product(range(n_food), repeat=n)
         else:  # greedy: everyone to the item the whole team reaches soonest, as a fallback
-            nearest = min(range(n_food), key=lambda f: sum(min(maps[f][c][s] for c in sides[f]) if sides[f] else INF for s in starts))
+            def team_time(f: int) -> float:
+                return sum(min(maps[f][c][s] for c in sides[f]) if sides[f] else INF for s in starts)
+
+            nearest = min(range(n_food), key=team_time)
             candidates = iter([(nearest,) * n])
         best_key, best_cells, best_choice = None, {}, None
         for choice in candidates:
@@ -197,8 +200,8 @@ class LbfPlanner(GridPlanner):
         assert best_choice is not None
         food_of = list(best_choice)
         target = list(starts)
-        for f, (members, cells) in best_cells.items():
-            for i, cell in zip(members, cells):
+        for _f, (members, cells) in best_cells.items():
+            for i, cell in zip(members, cells, strict=False):
                 target[i] = cell
         return food_of, target, maps
 
@@ -230,7 +233,11 @@ class LbfPlanner(GridPlanner):
                 loading.update(adjacent)
         horizon = self.horizon or 2 * (w.n_rows + w.n_cols)
         heur = [maps[food_of[i]].get(target[i]) if food_of[i] >= 0 else None for i in range(n)]
-        order = sorted(range(n), key=lambda i: (i not in loading, starts[i] != target[i], heur[i][starts[i]] if heur[i] else 0, i))
+        # loading and arrived agents first (they stay), then the nearest to their cells
+        def rank(i: int) -> tuple[bool, bool, float, int]:
+            return (i not in loading, starts[i] != target[i], heur[i][starts[i]] if heur[i] else 0.0, i)
+
+        order = sorted(range(n), key=rank)
         best: tuple[int, list[list[int]]] | None = None
         for _ in range(self.restarts + 1):
             res = Reservations(n_cells, horizon)
@@ -274,9 +281,10 @@ class LbfPlanner(GridPlanner):
                         out.append(nxt)
             return out
 
-        return spacetime_astar(
-            start, successors, h.__getitem__, lambda cell, t: cell == goal and res.settled(cell, t), horizon, self.max_expansions
-        )
+        def arrived(cell: int, t: int) -> bool:
+            return cell == goal and res.settled(cell, t)
+
+        return spacetime_astar(start, successors, h.__getitem__, arrived, horizon, self.max_expansions)
 
 
 def _move(w: LbfWorld, path: list[int]) -> int:

@@ -163,7 +163,7 @@ class RwarePlanner(GridPlanner):
         if hit is not None:
             self._dist.move_to_end(key)
             return hit
-        fwd = self.forward_cells(world.n_rows, world.n_cols)
+        self.forward_cells(world.n_rows, world.n_cols)
         n_cols = world.n_cols
         dist = [INF] * (world.n_rows * n_cols * 4)
         queue: deque[int] = deque()
@@ -243,7 +243,7 @@ class RwarePlanner(GridPlanner):
                 for r, i in enumerate(free):
                     cost[r, s] = min(fetch[poses[i]] + 1 + carry, 1e6)
             rows, cols = linear_sum_assignment(cost)
-            for r, s in zip(rows, cols):
+            for r, s in zip(rows, cols, strict=False):
                 i, cell = free[r], shelves[s]
                 if cells[i] == cell:
                     roles[i], targets[i] = "pick_up", (cell,)
@@ -291,7 +291,10 @@ class RwarePlanner(GridPlanner):
             order = [failed[0]] + [j for j in order if j != failed[0]]
         assert best is not None
         paths = best[1]
-        actions = np.array([TOGGLE_LOAD if roles[i] in ("pick_up", "put_down") else _first_action(paths[i]) for i in range(n_agents)], dtype=np.int64)
+        actions = np.array(
+            [TOGGLE_LOAD if roles[i] in ("pick_up", "put_down") else _first_action(paths[i]) for i in range(n_agents)],
+            dtype=np.int64,
+        )
         return actions, {"roles": roles, "targets": targets, "paths": paths, "failed": best[0]}
 
     def _search(

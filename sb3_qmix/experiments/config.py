@@ -60,6 +60,8 @@ PLANNERS: dict[str, tuple[str, str]] = {
     "random": ("sb3_qmix.planners.random", "RandomPlanner"),
     "llm": ("sb3_qmix.planners.llm", "LLMPlanner"),
     "openai": ("sb3_qmix.planners.server", "OpenAIPlanner"),
+    "rware": ("sb3_qmix.planners.rware", "RwarePlanner"),
+    "lbf": ("sb3_qmix.planners.lbf", "LbfPlanner"),
 }
 POLICIES = ("AttnPolicy", "MlpPolicy", "RnnPolicy")  # QMIX.policy_aliases
 

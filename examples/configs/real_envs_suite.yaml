@@ -1,0 +1,14 @@
+# RWARE tiny 2ag and LBF 8x8-2p-2f-coop as they come (issue 13): plain QMIX, QMIX + the task's
+# grid expert, and the random-planner control, 3 seeds each, at the target budgets (1M / 2M steps):
+#   sb3-qmix benchmark examples/configs/real_envs_suite.yaml --workers 2
+#   sb3-qmix plot runs/real_envs_suite
+# Needs pip install "sb3_qmix[rware,lbf]". A small-budget run: python benchmarks/real_envs.py.
+description: plain QMIX, QMIX + grid expert, random-planner control on RWARE tiny 2ag and LBF 8x8-2p-2f-coop
+seeds: 3
+experiments:
+  - config: lbf_qmix.yaml
+  - config: lbf_qmix_expert.yaml
+  - config: lbf_control_random.yaml
+  - config: rware_qmix.yaml
+  - config: rware_qmix_expert.yaml
+  - config: rware_control_random.yaml

@@ -195,6 +195,19 @@ def test_look_alike_is_accepted_by_adapter_make_ma_vec_env_and_qmix():
     model.learn(total_timesteps=30)
 
 
+def test_episode_limit_found_in_a_wrapped_envs_config_object():
+    class GridConfig:  # like POGEMA: PogemaParallel.env.grid_config.max_episode_steps
+        max_episode_steps = 64
+
+    class Inner:
+        grid_config = GridConfig()
+
+    env = LookAlike(limit_in_config=False)
+    env.env = Inner()
+    assert find_episode_limit(env) == 64
+    assert find_episode_limit(LookAlike(limit_in_config=False)) is None
+
+
 def test_episode_limit_fallback_warns():
     with pytest.warns(UserWarning, match="declares no time limit"):
         model = QMIX("MlpPolicy", LookAlike(limit_in_config=False), learning_starts=10, seed=0)

@@ -49,6 +49,17 @@ CASES: dict[str, tuple[str, list[str], list[str]]] = {
         [rf"best mean eval return: {NUMBER}", r"checkpoints: \['qmix_100_steps\.zip', 'qmix_50_steps\.zip'\]"],
         ["logs/best/best_model.zip", "logs/eval/evaluations.npz"],
     ),
+    "grid_envs.py": (
+        "--total-timesteps 120 --learning-starts 60 --rware-steps 60",
+        [
+            r"rware: obs \(2, 71\), state \(456,\), 5 actions, episode limit 60",
+            r"lbf: obs \(2, 12\), state \(14,\), 6 actions, episode limit 50",
+            r"RwarePlanner: \d+ deliveries in 60 steps",
+            r"LbfPlanner: return 1\.00 in \d+ steps",
+            r"the expert acted at \d+ of 120 env steps",
+        ],
+        [],
+    ),
     "pettingzoo_api.py": (
         "--total-timesteps 75 --learning-starts 50 --episodes 1",
         [rf"episode 0: actions for \['agent_0', 'agent_1', 'agent_2'\]; team return {NUMBER}"],

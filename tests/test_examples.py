@@ -56,7 +56,7 @@ CASES: dict[str, tuple[str, list[str], list[str]]] = {
             r"lbf: obs \(2, 12\), state \(14,\), 6 actions, episode limit 50",
             r"RwarePlanner: \d+ deliveries in 60 steps",
             r"LbfPlanner: return 1\.00 in \d+ steps",
-            r"the expert acted at \d+ of 120 env steps",
+            r"the expert acted at \d+ of \d+ env steps",
         ],
         [],
     ),

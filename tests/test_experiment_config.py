@@ -34,7 +34,8 @@ def write(tmp_path: Path, text: str, name: str = "exp.yaml") -> Path:
 def test_every_shipped_config_validates(name):
     config = load_config(CONFIGS / name)
     assert config.name == name.removesuffix(".yaml")
-    assert config.env == "simple_spread_v3" and config.total_timesteps >= 10_000
+    real_envs = ("rware:rware-tiny-2ag-v2", "lbforaging:Foraging-8x8-2p-2f-coop-v3")  # real_envs_suite.yaml
+    assert config.env in ("simple_spread_v3", *real_envs) and config.total_timesteps >= 10_000
     assert config.eval.freq > 0 and config.checkpoint.freq > 0
     # a config survives its own round trip (what each run folder keeps as config.yaml)
     again = config_from_dict(config.to_dict())
@@ -44,7 +45,8 @@ def test_every_shipped_config_validates(name):
 @pytest.mark.parametrize("name", SUITES)
 def test_every_shipped_suite_validates(name):
     suite = load_suite(CONFIGS / name)
-    assert suite.seeds == [0, 1, 2, 3, 4] and len(suite.experiments) >= 5
+    seeds = [0, 1, 2] if name == "real_envs_suite.yaml" else [0, 1, 2, 3, 4]
+    assert suite.seeds == seeds and len(suite.experiments) >= 5
 
 
 def test_shipped_configs_are_the_papers_experiments():

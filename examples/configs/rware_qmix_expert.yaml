@@ -12,4 +12,4 @@ expert:
   warmup_steps: null
   plan_horizon: 1
   expert_margin: 1.0
-  margin: 0.8
+  expert_margin_gap: 0.8

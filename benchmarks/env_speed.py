@@ -34,9 +34,11 @@ def bench_mpe2(n_agents: int, seconds: float, seed: int) -> float:
     :param seed: reset seed and action seed.
     :return: joint steps per second.
     """
-    from mpe2 import simple_spread_v3
+    from sb3_qmix.envs.mpe2_versions import mpe2_module
 
-    env = simple_spread_v3.parallel_env(N=n_agents, continuous_actions=False)
+    simple_spread = mpe2_module("simple_spread")
+
+    env = simple_spread.parallel_env(N=n_agents, continuous_actions=False)
     env.reset(seed=seed)
     agents = list(env.possible_agents)
     actions = np.random.default_rng(seed).integers(0, 5, (_ACTION_BLOCK, n_agents)).tolist()

@@ -160,9 +160,11 @@ def team_returns(planner: Any, episodes: int, n_agents: int, seed: int, rng_seed
 
     Episode ``k`` is the mpe2 env reset with seed ``seed + k``; every policy plays the same episodes.
     """
-    from mpe2 import simple_spread_v3
+    from sb3_qmix.envs.mpe2_versions import mpe2_module
 
-    envs = [simple_spread_v3.parallel_env(N=n_agents, max_cycles=25, local_ratio=0.5) for _ in range(episodes)]
+    simple_spread = mpe2_module("simple_spread")
+
+    envs = [simple_spread.parallel_env(N=n_agents, max_cycles=25, local_ratio=0.5) for _ in range(episodes)]
     obs = [env.reset(seed=seed + k)[0] for k, env in enumerate(envs)]
     agents = envs[0].possible_agents
     rng = np.random.default_rng(rng_seed)

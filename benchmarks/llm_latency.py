@@ -51,11 +51,13 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 def observations(n_agents: int, n: int, seed: int) -> list[dict[str, np.ndarray]]:
     """Observations of simple_spread under random play (velocities are non-zero)."""
-    from mpe2 import simple_spread_v3
+    from sb3_qmix.envs.mpe2_versions import mpe2_module
+
+    simple_spread = mpe2_module("simple_spread")
 
     from sb3_qmix.envs import ParallelEnvAdapter
 
-    env = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=n_agents, max_cycles=25))
+    env = ParallelEnvAdapter(simple_spread.parallel_env(N=n_agents, max_cycles=25))
     rng = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     out: list[dict[str, np.ndarray]] = []

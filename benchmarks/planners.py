@@ -27,9 +27,10 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from mpe2 import simple_spread_v3  # noqa: E402
-
+from sb3_qmix.envs.mpe2_versions import mpe2_module  # noqa: E402
 from sb3_qmix.planners import AStarPlanner, BasePlanner, HungarianPlanner  # noqa: E402
+
+simple_spread = mpe2_module("simple_spread")  # the installed mpe2 line's (v3 in mpe2 1.1, v4 in 1.2)
 
 Policy = Callable[[np.ndarray, np.random.Generator], np.ndarray]  # (1, N, obs_dim) -> (N,)
 
@@ -53,7 +54,7 @@ def evaluate(policy: Policy, episodes: int, n_agents: int, max_cycles: int) -> t
     :param max_cycles: episode length
     :return: team return and collision count per episode, each shape (episodes,)
     """
-    env = simple_spread_v3.parallel_env(N=n_agents, max_cycles=max_cycles, local_ratio=0.5)
+    env = simple_spread.parallel_env(N=n_agents, max_cycles=max_cycles, local_ratio=0.5)
     returns, collisions = np.zeros(episodes), np.zeros(episodes)
     for ep in range(episodes):
         obs, _ = env.reset(seed=ep)
@@ -82,7 +83,7 @@ def planning_time_ms(planner: BasePlanner, n_envs: int, n_agents: int, max_cycle
     :param episodes: batched episodes to record observations from
     :return: milliseconds per call
     """
-    envs = [simple_spread_v3.parallel_env(N=n_agents, max_cycles=max_cycles) for _ in range(n_envs)]
+    envs = [simple_spread.parallel_env(N=n_agents, max_cycles=max_cycles) for _ in range(n_envs)]
     batches = []
     for ep in range(episodes):
         obs = [env.reset(seed=1000 + ep * n_envs + i)[0] for i, env in enumerate(envs)]

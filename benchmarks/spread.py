@@ -17,16 +17,18 @@ import time
 import numpy as np
 import torch as th
 from common import parse_overrides
-from mpe2 import simple_spread_v3
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_qmix import QMIX
 from sb3_qmix.envs import VecSimpleSpread, make_ma_vec_env
+from sb3_qmix.envs.mpe2_versions import mpe2_module
 from sb3_qmix.planners import HungarianPlanner, RandomPlanner
+
+simple_spread = mpe2_module("simple_spread")  # the installed mpe2 line's (v3 in mpe2 1.1, v4 in 1.2)
 
 
 def raw_pettingzoo_rate(n_agents: int, seconds: float) -> float:
-    env = simple_spread_v3.parallel_env(N=n_agents)
+    env = simple_spread.parallel_env(N=n_agents)
     env.reset(seed=0)
     rng = np.random.default_rng(0)
     steps, start = 0, time.perf_counter()
@@ -91,8 +93,10 @@ def main() -> None:
     pz_rate = raw_pettingzoo_rate(args.n_agents, 3.0)
     vec_rate = raw_vectorized_rate(args.n_agents, model.n_envs, 3.0)
 
-    print(f"QMIX {args.policy}, simple_spread N={args.n_agents}, {args.total_timesteps} steps, "
-          f"n_envs={model.n_envs}, env={'PettingZoo' if args.pettingzoo else 'VecSimpleSpread'}, overrides={kwargs}")
+    print(
+        f"QMIX {args.policy}, simple_spread N={args.n_agents}, {args.total_timesteps} steps, "
+        f"n_envs={model.n_envs}, env={'PettingZoo' if args.pettingzoo else 'VecSimpleSpread'}, overrides={kwargs}"
+    )
     print(f"| policy | team return (mean ± std, {args.episodes} episodes) |\n|---|---|")
     for name, (mean, std) in results.items():
         print(f"| {name} | {mean:.1f} ± {std:.1f} |")

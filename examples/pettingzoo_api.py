@@ -11,9 +11,8 @@ from __future__ import annotations
 
 import argparse
 
-from mpe2 import simple_spread_v3
-
 from sb3_qmix import QMIX
+from sb3_qmix.envs import make_parallel_env
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -27,13 +26,13 @@ def main(argv: list[str] | None = None) -> None:
     # A PettingZoo ParallelEnv is wrapped in a ParallelEnvAdapter by QMIX itself.
     model = QMIX(
         "MlpPolicy",
-        simple_spread_v3.parallel_env(N=3, max_cycles=25),
+        make_parallel_env("simple_spread_v3", dict(N=3, max_cycles=25)),
         learning_starts=args.learning_starts,
         seed=args.seed,
     )
     model.learn(total_timesteps=args.total_timesteps)
 
-    env = simple_spread_v3.parallel_env(N=3, max_cycles=25)
+    env = make_parallel_env("simple_spread_v3", dict(N=3, max_cycles=25))
     for episode in range(args.episodes):
         observations, infos = env.reset(seed=args.seed + episode)
         team_return = 0.0

@@ -11,10 +11,10 @@ from __future__ import annotations
 import argparse
 import time
 
-from mpe2 import simple_spread_v3
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
 
 from sb3_qmix import QMIX, ParallelEnvAdapter, make_ma_vec_env
+from sb3_qmix.envs import make_parallel_env
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     # One adapter = one whole team as a gymnasium env.
-    adapter = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=3, max_cycles=25))
+    adapter = ParallelEnvAdapter(make_parallel_env("simple_spread_v3", dict(N=3, max_cycles=25)))
     print("observation space:", adapter.observation_space)
     print("action space:", adapter.action_space)
     print("episode limit:", adapter.max_episode_length, "entity layout:", adapter.entity_layout)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from mpe2 import simple_spread_v3
 from pettingzoo.test import parallel_api_test
 from stable_baselines3.common.env_checker import check_env
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -12,10 +11,13 @@ from toy_envs import ContinuousEnv, HeteroEnv
 
 from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, make_ma_vec_env
 from sb3_qmix.envs.adapter import NO_OP
+from sb3_qmix.envs.mpe2_versions import mpe2_module
+
+simple_spread = mpe2_module("simple_spread")  # the installed mpe2 line's simple_spread (v3 in mpe2 1.1, v4 in 1.2)
 
 
 def test_check_env_passes_on_simple_spread_and_two_step():
-    check_env(ParallelEnvAdapter(simple_spread_v3.parallel_env(N=3)), warn=False)
+    check_env(ParallelEnvAdapter(simple_spread.parallel_env(N=3)), warn=False)
     check_env(ParallelEnvAdapter(TwoStepGame()), warn=False)
     check_env(ParallelEnvAdapter(HeteroEnv()), warn=False)
 
@@ -25,7 +27,7 @@ def test_two_step_game_passes_pettingzoo_parallel_api_test():
 
 
 def test_simple_spread_spaces_and_state_match_mpe2():
-    raw = simple_spread_v3.parallel_env(N=3, max_cycles=25)
+    raw = simple_spread.parallel_env(N=3, max_cycles=25)
     adapter = ParallelEnvAdapter(raw)
     assert adapter.observation_space["obs"].shape == (3, 18)
     assert adapter.observation_space["state"].shape == (54,)
@@ -77,7 +79,7 @@ def test_agent_leaving_early_is_masked_and_excluded_from_reward():
 
 
 def test_time_limit_is_truncation_and_keeps_last_observation():
-    adapter = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=2, max_cycles=3))
+    adapter = ParallelEnvAdapter(simple_spread.parallel_env(N=2, max_cycles=3))
     adapter.reset(seed=0)
     for _t in range(3):
         obs, _, term, trunc, _ = adapter.step(np.array([1, 2]))
@@ -97,9 +99,9 @@ def test_termination_when_all_agents_terminate():
 
 def test_bad_inputs_raise_clear_errors():
     with pytest.raises(TypeError, match="AEC"):
-        ParallelEnvAdapter(simple_spread_v3.env())
+        ParallelEnvAdapter(simple_spread.env())
     with pytest.raises(ValueError, match="Discrete"):
-        ParallelEnvAdapter(simple_spread_v3.parallel_env(continuous_actions=True))
+        ParallelEnvAdapter(simple_spread.parallel_env(continuous_actions=True))
     with pytest.raises(ValueError, match="Discrete"):
         ParallelEnvAdapter(ContinuousEnv())
     with pytest.raises(ValueError, match="Unknown env 'simple_sprad_v3'"):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 from gymnasium import spaces
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
@@ -48,15 +49,24 @@ def test_staggered_episodes_from_two_envs_are_stored_whole():
     assert not buf.complete[2] and buf.obs[2, 0, 0, 0] == 100
 
 
-def test_end_open_episodes_restarts_every_env_in_a_fresh_slot():
+def test_end_open_episodes_closes_them_as_cuts_and_restarts_every_env_in_a_fresh_slot():
     buf = EpisodeReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=2, max_episode_length=5)
     buf.add(batch([0, 10]), batch([1, 11]), np.zeros((2, 2)), np.zeros(2), np.array([False, False]), [{}, {}])
-    buf.end_open_episodes()  # e.g. a resumed run whose envs were reset
+    buf.end_open_episodes()  # e.g. learn() or a resumed run reset the envs
     buf.add(batch([50, 60]), batch([51, 61]), np.zeros((2, 2)), np.zeros(2), np.array([True, True]), [{}, {}])
-    assert buf.n_complete() == 2 and buf.size() == 2  # the cut episodes are never sampled
-    done = np.flatnonzero(buf.complete)
-    np.testing.assert_array_equal(np.sort(buf.obs[done, 0, 0, 0]), [50, 60])  # new slots, starting at step 0
-    assert not buf.complete[:2].any()
+    # The two one-step episodes were closed (as time-limit cuts: not terminal), not continued.
+    assert buf.n_complete() == 4 and buf.size() == 4
+    np.testing.assert_array_equal(buf.lengths[:4], [1, 1, 1, 1])
+    np.testing.assert_array_equal(buf.obs[:2, :2, 0, 0], [[0, 1], [10, 11]])
+    np.testing.assert_array_equal(buf.terminated[:2, 0], [0, 0])
+    np.testing.assert_array_equal(np.sort(buf.obs[2:4, 0, 0, 0]), [50, 60])  # new slots, starting at step 0
+    buf.end_open_episodes()  # nothing open: nothing changes
+    assert buf.n_complete() == 4 and buf.size() == 4
+
+
+def test_optimize_memory_usage_is_accepted_and_warns_that_it_does_nothing():
+    with pytest.warns(UserWarning, match="ignores optimize_memory_usage"):
+        EpisodeReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", optimize_memory_usage=True)
 
 
 def test_long_episode_continues_in_a_new_slot():

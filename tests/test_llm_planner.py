@@ -13,9 +13,9 @@ import pytest
 
 pytest.importorskip("transformers", reason="the LLM extra is not installed (pip install 'sb3_qmix[llm]')")
 import torch  # noqa: E402
-from mpe2 import simple_spread_v3  # noqa: E402
 
 from sb3_qmix.envs import ParallelEnvAdapter  # noqa: E402
+from sb3_qmix.envs.mpe2_versions import mpe2_module  # noqa: E402
 from sb3_qmix.planners import LLMPlanner, PlannerError, PlanningPrompt  # noqa: E402
 from sb3_qmix.planners.llm import (  # noqa: E402
     answer_hidden_states,
@@ -25,6 +25,8 @@ from sb3_qmix.planners.llm import (  # noqa: E402
     tiny_random_llm,
 )
 from sb3_qmix.planners.prompts import CONVERSATION_TEMPLATES, ConversationTemplate, conversation_template  # noqa: E402
+
+simple_spread_v3 = mpe2_module("simple_spread")  # the installed mpe2 line's simple_spread (v3 in mpe2 1.1, v4 in 1.2)
 
 pytestmark = pytest.mark.usefixtures("no_network")  # see conftest.py
 

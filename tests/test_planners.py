@@ -6,8 +6,8 @@ from itertools import combinations
 
 import numpy as np
 import pytest
-from mpe2 import simple_spread_v3
 
+from sb3_qmix.envs.mpe2_versions import mpe2_module
 from sb3_qmix.planners import (
     AStarPlanner,
     BasePlanner,
@@ -21,6 +21,8 @@ from sb3_qmix.planners import (
     register_task,
 )
 from sb3_qmix.planners import tasks as tasks_module
+
+simple_spread_v3 = mpe2_module("simple_spread")  # the installed mpe2 line's simple_spread (v3 in mpe2 1.1, v4 in 1.2)
 
 NOOP, LEFT, RIGHT, DOWN, UP = range(5)
 PLANNERS = {

@@ -7,7 +7,6 @@ import os
 import numpy as np
 import pytest
 import torch as th
-from mpe2 import simple_spread_v3
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
@@ -15,7 +14,10 @@ from toy_envs import HeteroEnv
 
 from sb3_qmix import QMIX
 from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, VecSimpleSpread, make_ma_vec_env
+from sb3_qmix.envs.mpe2_versions import mpe2_module
 from sb3_qmix.qmix.mixers import QMixer
+
+simple_spread = mpe2_module("simple_spread")  # the installed mpe2 line's (v3 in mpe2 1.1, v4 in 1.2)
 
 TINY = dict(hidden_dim=16)
 FAST = dict(learning_starts=50, batch_size=4, buffer_size=1_000, target_update_interval=50, policy_kwargs=TINY)
@@ -40,7 +42,7 @@ def test_learn_runs_and_logs_on_simple_spread(policy, tmp_path):
 
 
 def test_accepts_name_parallel_env_adapter_and_vec_env():
-    for env in (simple_spread_v3.parallel_env(N=2), ParallelEnvAdapter(TwoStepGame()), spread(), "two_step_v0"):
+    for env in (simple_spread.parallel_env(N=2), ParallelEnvAdapter(TwoStepGame()), spread(), "two_step_v0"):
         model = QMIX("MlpPolicy", env, **FAST)
         assert model.n_envs == 1
     model = QMIX("AttnPolicy", "simple_spread_v3", seed=0, **FAST)
@@ -57,7 +59,7 @@ def test_rejects_bad_inputs():
     with pytest.raises((TypeError, AssertionError), match="MultiDiscrete|Dict"):
         QMIX("MlpPolicy", CartPoleEnv())
     with pytest.raises(TypeError, match="AEC"):
-        QMIX("MlpPolicy", simple_spread_v3.env())
+        QMIX("MlpPolicy", simple_spread.env())
     with pytest.raises(ValueError, match="Unknown mixer"):
         QMIX("MlpPolicy", spread(), mixer="qtran")
     with pytest.raises(ValueError, match="Unknown policy"):
@@ -71,7 +73,7 @@ def test_predict_shapes_dict_and_pettingzoo_inputs():
     assert actions.shape == (2, 2) and state is None
     single, _ = model.predict({k: v[0] for k, v in obs.items()}, deterministic=True)
     np.testing.assert_array_equal(single, actions[0])
-    raw = simple_spread_v3.parallel_env(N=2, max_cycles=10)
+    raw = simple_spread.parallel_env(N=2, max_cycles=10)
     agent_obs, _ = raw.reset(seed=0)
     agent_actions, _ = model.predict(agent_obs, deterministic=True)
     assert set(agent_actions) == set(raw.agents) and all(0 <= a < 5 for a in agent_actions.values())

@@ -1,4 +1,4 @@
-"""VecSimpleSpread against mpe2's simple_spread_v3 (physics, observations, rewards, episode ends) and the VecEnv API."""
+"""VecSimpleSpread against the installed mpe2's simple_spread (v3 or v4: physics, observations, rewards, episode ends) and the VecEnv API."""
 
 from __future__ import annotations
 
@@ -8,16 +8,18 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium import spaces
-from mpe2 import simple_spread_v3
 from stable_baselines3.common.vec_env import DummyVecEnv, VecMonitor
 
+from sb3_qmix.envs.mpe2_versions import mpe2_module
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
+
+simple_spread = mpe2_module("simple_spread")  # the installed mpe2 line's simple_spread (v3 in mpe2 1.1, v4 in 1.2)
 
 ATOL = 1e-5  # float32 tolerance (in practice the two implementations agree bit for bit)
 
 
 def _mpe2_env(N: int, local_ratio: float = 0.5, max_cycles: int = 25):
-    return simple_spread_v3.parallel_env(N=N, local_ratio=local_ratio, max_cycles=max_cycles, continuous_actions=False)
+    return simple_spread.parallel_env(N=N, local_ratio=local_ratio, max_cycles=max_cycles, continuous_actions=False)
 
 
 def _mpe2_obs(env, obs: dict) -> np.ndarray:

@@ -105,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
     from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
     from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return
     from sb3_qmix.planners import RandomPlanner
@@ -153,7 +154,7 @@ def run(args: argparse.Namespace) -> int:
         return mean_return(policy, make_eval_env(config), episodes)
 
     rows = [("QMIX", *score(model)), ("uniform random", *score(RandomPlanner(config.seed)))]
-    if config.env == "simple_spread_v3":
+    if is_simple_spread(config.env):
         from sb3_qmix.planners import HungarianPlanner
 
         rows.append(("Hungarian scripted (velocity lead)", *score(HungarianPlanner(velocity_lead=True))))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -45,7 +46,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
     :param device: where sampled tensors go.
     :param n_envs: number of envs writing into the buffer.
     :param max_episode_length: steps per slot.
-    :param optimize_memory_usage: unused (accepted for SB3 compatibility).
+    :param optimize_memory_usage: accepted because SB3's ``OffPolicyAlgorithm`` passes it, and has no
+        effect: each step's observation is stored once already (the next observation of step ``t`` is
+        the observation of step ``t + 1``), which is what SB3's option achieves. ``True`` warns.
     :param handle_timeout_termination: treat ``TimeLimit.truncated`` as a cut, not an end (bootstrap).
     :param n_bootstrap: number of ensemble members that each get a ``Poisson(1)`` weight per stored
         episode, drawn once when the episode's slot is opened (0: none). Fixed per episode, as
@@ -68,6 +71,12 @@ class EpisodeReplayBuffer(ReplayBuffer):
         bootstrap_seed: int | None = None,
     ) -> None:
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
+        if optimize_memory_usage:
+            warnings.warn(
+                "EpisodeReplayBuffer ignores optimize_memory_usage=True: it already stores each observation once. "
+                "Fix: drop the option.",
+                stacklevel=2,
+            )
         if max_episode_length < 1:
             raise ValueError(f"max_episode_length must be >= 1, got {max_episode_length}.")
         self.max_episode_length = int(max_episode_length)
@@ -110,7 +119,8 @@ class EpisodeReplayBuffer(ReplayBuffer):
         if self.bootstrap is not None:
             # Poisson(1) counts: the online version of resampling with replacement (Oza & Russell 2001).
             self.bootstrap[slot] = self._bootstrap_rng.poisson(1.0, self.n_bootstrap)
-        # A slot still being written by another env is never reused: that env restarts elsewhere.
+        # The oldest slot may still be written by another env (an episode longer than the buffer
+        # turns over): it is taken anyway, and that env restarts in a fresh slot at its next add.
         for other in np.flatnonzero(self._slot == slot):
             self._slot[other] = -1
         self._slot[env] = slot
@@ -172,11 +182,18 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.action_mask[slots, t] = obs["action_mask"][envs]
 
     def end_open_episodes(self) -> None:
-        """Drop the half-written episode of every env: their next ``add`` opens a new slot.
+        """Close the half-written episode of every env: their next ``add`` opens a new slot.
 
-        For a buffer restored while its envs were reset (a resumed run): the unfinished
-        episodes stay unsampled (only finished slots are) until their slots are reused.
+        Call it whenever the envs are reset while episodes are open (``learn`` does, when SB3 resets
+        the envs at its start or after a callback stopped it; a resumed run does, after restoring
+        the buffer). Otherwise the next ``add`` would continue the old episode with the new one's
+        steps. The steps already stored stay, as an episode cut by a time limit (sampled, and its
+        last step bootstraps from its next observation); a slot with no step yet is dropped.
         """
+        for env in np.flatnonzero((self._slot >= 0) & (self._step > 0)):
+            slot = self._slot[env]
+            self.complete[slot] = True
+            self._n_transitions += int(self.lengths[slot])
         self._slot[:] = -1
         self._step[:] = 0
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+from collections.abc import Callable
 from typing import Any
 
 import gymnasium as gym
@@ -9,10 +11,37 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.env import AECEnv, ParallelEnv
 
+from sb3_qmix.envs.cooperation import competitive_reason
 from sb3_qmix.envs.entities import EntityLayout, find_entity_layout
 
 NO_OP = 0  # the action a departed agent is left with; PettingZoo's MPE and most grid envs use 0
 _EPISODE_LIMIT_ATTRS = ("max_cycles", "max_steps", "max_episode_steps", "episode_limit")
+
+
+def unpack_agent_obs(
+    raw: Any, obs_dim: int, available: np.ndarray, flatten: Callable[[Any], np.ndarray] = np.ravel
+) -> tuple[np.ndarray, np.ndarray]:
+    """One agent's zero-padded observation and action mask from its PettingZoo observation.
+
+    PettingZoo envs with legal-action masks give ``{"observation": ..., "action_mask": ...}``;
+    the agent's own mask then narrows ``available`` (actions beyond its length are unavailable).
+
+    :param raw: the agent's observation, or such a dict.
+    :param obs_dim: length to pad the flat observation to.
+    :param available: ``(n_actions,)`` int8 actions the agent has at all.
+    :param flatten: turns the observation into a 1-D array (e.g. ``gymnasium.spaces.flatten``).
+    :return: ``(obs_dim,)`` float32 observation and ``(n_actions,)`` int8 mask.
+    """
+    mask = np.array(available, dtype=np.int8)
+    if isinstance(raw, dict) and "action_mask" in raw:
+        own = np.asarray(raw["action_mask"], dtype=np.int8).reshape(-1)
+        mask[: own.shape[0]] &= own
+        mask[own.shape[0] :] = 0
+        raw = raw["observation"]
+    flat = np.asarray(flatten(raw), dtype=np.float32).reshape(-1)
+    padded = np.zeros(obs_dim, dtype=np.float32)
+    padded[: flat.shape[0]] = flat
+    return padded, mask
 
 
 def find_episode_limit(parallel_env: Any) -> int | None:
@@ -68,10 +97,18 @@ class ParallelEnvAdapter(gym.Env):
         if not isinstance(parallel_env, ParallelEnv) and not hasattr(parallel_env, "possible_agents"):
             raise TypeError(
                 f"ParallelEnvAdapter needs a PettingZoo ParallelEnv, got {type(parallel_env).__name__}. "
-                "Fix: pass e.g. `mpe2.simple_spread_v3.parallel_env()`."
+                "Fix: pass e.g. `sb3_qmix.envs.make_parallel_env('simple_spread_v3')`."
             )
         if reward_aggregation not in ("sum", "mean"):
             raise ValueError(f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}.")
+        competitive = competitive_reason(parallel_env)
+        if competitive is not None:
+            warnings.warn(
+                f"{competitive}. The adapter sums every agent's reward into one team reward, which QMIX "
+                "maximises: opposing rewards cancel out, so the learned policy serves no side. Fix: use a "
+                "cooperative env (e.g. simple_spread, simple_reference, simple_speaker_listener).",
+                stacklevel=2,
+            )
         self.parallel_env = parallel_env
         self.reward_aggregation = reward_aggregation
         self.possible_agents: list[str] = list(parallel_env.possible_agents)
@@ -81,7 +118,7 @@ class ParallelEnvAdapter(gym.Env):
 
         self._obs_dims: list[int] = []
         self._n_actions: list[int] = []
-        self._has_own_mask = False
+        self._obs_spaces: list[spaces.Space] = []  # each agent's observation space, without its action mask
         for agent in self.possible_agents:
             act_space = parallel_env.action_space(agent)
             if not isinstance(act_space, spaces.Discrete):
@@ -92,9 +129,8 @@ class ParallelEnvAdapter(gym.Env):
             self._n_actions.append(int(act_space.n))
             obs_space = parallel_env.observation_space(agent)
             if isinstance(obs_space, spaces.Dict) and "action_mask" in obs_space.spaces:
-                # PettingZoo's convention for envs with legal-action masks.
-                self._has_own_mask = True
-                obs_space = obs_space["observation"]
+                obs_space = obs_space["observation"]  # PettingZoo's convention for envs with legal-action masks
+            self._obs_spaces.append(obs_space)
             self._obs_dims.append(int(spaces.flatdim(obs_space)))
         self.obs_dim = max(self._obs_dims)
         self.n_actions = max(self._n_actions)
@@ -133,17 +169,8 @@ class ParallelEnvAdapter(gym.Env):
 
     # ------------------------------------------------------------------ helpers
     def _agent_obs(self, agent_index: int, raw: Any) -> tuple[np.ndarray, np.ndarray]:
-        agent = self.possible_agents[agent_index]
-        mask = self._static_mask[agent_index].copy()
-        obs_space = self.parallel_env.observation_space(agent)
-        if self._has_own_mask and isinstance(raw, dict) and "action_mask" in raw:
-            own = np.asarray(raw["action_mask"], dtype=np.int8).reshape(-1)
-            mask[: own.shape[0]] &= own
-            raw, obs_space = raw["observation"], obs_space["observation"]
-        flat = np.asarray(spaces.flatten(obs_space, raw), dtype=np.float32)
-        padded = np.zeros(self.obs_dim, dtype=np.float32)
-        padded[: flat.shape[0]] = flat
-        return padded, mask
+        space = self._obs_spaces[agent_index]
+        return unpack_agent_obs(raw, self.obs_dim, self._static_mask[agent_index], lambda x: spaces.flatten(space, x))
 
     def _pack(self, raw_obs: dict[str, Any]) -> dict[str, np.ndarray]:
         # An agent's last observation is kept on the step it leaves (a time-limit cut bootstraps

@@ -97,4 +97,5 @@ def _simple_spread_layout(obs_dim: int, n_agents: int) -> EntityLayout | None:
     return tuple(groups)
 
 
-register_entity_layout("simple_spread_v3", _simple_spread_layout)
+for _name in ("simple_spread_v3", "simple_spread_v4"):  # mpe2 1.1 and 1.2 (sb3_qmix.envs.mpe2_versions)
+    register_entity_layout(_name, _simple_spread_layout)

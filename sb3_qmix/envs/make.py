@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import pkgutil
 from collections.abc import Callable
 from typing import Any
 
@@ -13,20 +12,13 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv, VecMonitor
 
 from sb3_qmix.envs.adapter import ParallelEnvAdapter
+from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, mpe2_names, resolve_mpe2_name
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
 EnvSpec = str | Callable[..., ParallelEnv] | ParallelEnv
 
 # Envs shipped with this package, addressed by name like the mpe2 ones.
 BUILTIN_ENVS = {"two_step_v0": "sb3_qmix.envs.two_step:parallel_env"}
-
-
-def _mpe2_names() -> list[str]:
-    try:
-        import mpe2
-    except ImportError:
-        return []
-    return sorted(m.name for m in pkgutil.iter_modules(mpe2.__path__) if m.name.endswith(tuple("0123456789")))
 
 
 def _import_factory(path: str) -> Callable[..., Any]:
@@ -44,7 +36,9 @@ def _import_factory(path: str) -> Callable[..., Any]:
 def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
     """Turn an env name or import path into a callable that builds the PettingZoo env.
 
-    :param env: an mpe2 module name (``"simple_spread_v3"``), a built-in name (``"two_step_v0"``),
+    :param env: an mpe2 module name (``"simple_spread_v3"``; a name of the other mpe2 line, such as
+        ``"simple_spread_v4"`` on mpe2 1.1, builds the installed version, see
+        :mod:`~sb3_qmix.envs.mpe2_versions`), a built-in name (``"two_step_v0"``),
         a ``"package.module:factory"`` path, or a callable.
     :return: a callable taking the env kwargs.
     """
@@ -56,13 +50,13 @@ def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
         return _import_factory(env)
     if env in BUILTIN_ENVS:
         return _import_factory(BUILTIN_ENVS[env])
-    names = _mpe2_names()
-    if env not in names:
+    installed = resolve_mpe2_name(env)
+    if installed is None:
         raise ValueError(
-            f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + names}. "
+            f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + mpe2_names()}. "
             "Fix: use one of them, a 'package.module:factory' path, or pass a callable returning a ParallelEnv."
         )
-    module = importlib.import_module(f"mpe2.{env}")
+    module = importlib.import_module(f"mpe2.{installed}")
     return module.parallel_env
 
 
@@ -108,15 +102,15 @@ def make_ma_vec_env(
     :param vec_env_kwargs: keyword arguments for the VecEnv class.
     :param vectorized: use the batched numpy :class:`~sb3_qmix.envs.VecSimpleSpread` (same spaces,
         physics and rewards as mpe2, all envs stepped at once) instead of one PettingZoo env per slot.
-        Only for ``"simple_spread_v3"``.
+        Only for simple_spread (``"simple_spread_v3"`` or ``"simple_spread_v4"``).
     :return: the VecEnv.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
     if vectorized:
-        if env != "simple_spread_v3":
+        if not is_simple_spread(env):
             raise ValueError(
-                f"vectorized=True is only available for 'simple_spread_v3', got {env!r}. "
+                f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))}, got {env!r}. "
                 "Fix: drop vectorized=True to step the PettingZoo env itself."
             )
         kwargs = dict(env_kwargs or {})

@@ -12,12 +12,7 @@ from sb3_qmix.common.callbacks import ExpertExplorationCallback
 from sb3_qmix.envs.make import make_ma_vec_env
 from sb3_qmix.experiments.config import PLANNERS, ConfigError, ExperimentConfig, ExpertSettings
 from sb3_qmix.qmix import QMIX
-from sb3_qmix.qmix.qmix import DEFAULT_VECTORIZED_ENVS
-
-
-def uses_vectorized(config: ExperimentConfig) -> bool:
-    """:return: whether training steps the batched ``VecSimpleSpread`` (QMIX's default for simple_spread_v3)."""
-    return config.vectorized if config.vectorized is not None else config.env == "simple_spread_v3"
+from sb3_qmix.qmix.qmix import env_from_name
 
 
 def make_train_env(config: ExperimentConfig, seed: int | None = None) -> VecEnv:
@@ -27,10 +22,8 @@ def make_train_env(config: ExperimentConfig, seed: int | None = None) -> VecEnv:
     :param seed: seed of the first env (default: ``config.seed``).
     :return: the VecEnv.
     """
-    vectorized = uses_vectorized(config)
-    n_envs = config.n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
     seed = config.seed if seed is None else seed
-    return make_ma_vec_env(config.env, n_envs=n_envs, seed=seed, env_kwargs=config.env_kwargs or None, vectorized=vectorized)
+    return env_from_name(config.env, config.n_envs, seed, config.env_kwargs or None, config.vectorized)
 
 
 def make_eval_env(config: ExperimentConfig) -> VecEnv:

@@ -433,9 +433,10 @@ def _check_choice(value: Any, choices: tuple[str, ...] | list[str], file: str, w
 
 
 def _env_names() -> list[str]:
-    from sb3_qmix.envs.make import BUILTIN_ENVS, _mpe2_names
+    from sb3_qmix.envs.make import BUILTIN_ENVS
+    from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, mpe2_names
 
-    return sorted(BUILTIN_ENVS) + _mpe2_names()
+    return sorted(BUILTIN_ENVS) + sorted({*mpe2_names(), *SIMPLE_SPREAD_NAMES})  # both mpe2 lines' simple_spread
 
 
 def _env_params(env: str) -> dict[str, inspect.Parameter] | None:
@@ -619,9 +620,11 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     if vectorized is not None and not isinstance(vectorized, bool):
         raise ConfigError(f"{file}: 'vectorized' must be true, false or null, got {vectorized!r}.")
     config.vectorized = vectorized
-    uses_vec = vectorized if vectorized is not None else env == "simple_spread_v3"
-    if uses_vec and env != "simple_spread_v3":
-        raise ConfigError(f"{file}: 'vectorized: true' is only available for env simple_spread_v3, got {env!r}.")
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
+
+    uses_vec = vectorized if vectorized is not None else is_simple_spread(env)
+    if uses_vec and not is_simple_spread(env):
+        raise ConfigError(f"{file}: 'vectorized: true' is only available for env simple_spread_v3 / v4, got {env!r}.")
     try:
         env_params = _env_params(env)
     except ValueError as exc:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.policies import BasePolicy
@@ -140,6 +141,60 @@ class QMIXPolicy(BasePolicy):
             explore = th.rand(actions.shape, generator=generator, device=actions.device) < epsilon
             actions = th.where(explore, random_available(mask, generator), actions)
         return actions, hidden, q
+
+    def initial_hidden(
+        self, state: np.ndarray | th.Tensor | None, batch_size: int, episode_start: np.ndarray | None = None
+    ) -> th.Tensor | None:
+        """The hidden state to act from: the caller's ``state``, zeros where none or where an episode starts.
+
+        :param state: ``(B, n_agents, H)`` (or one env's ``(n_agents, H)``) from the last call, or ``None``.
+        :param batch_size: ``B``.
+        :param episode_start: ``(B,)`` True where an episode starts.
+        :return: ``(B, n_agents, H)``, or ``None`` for a feed-forward agent.
+        """
+        if not self.recurrent:
+            return None
+        if state is None:
+            return self.agent_net.initial_state(batch_size)
+        hidden = th.as_tensor(state, dtype=th.float32, device=self.device)
+        hidden = hidden.unsqueeze(0) if hidden.dim() == 2 else hidden  # one env's (n_agents, H)
+        if episode_start is not None:
+            starts = th.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=self.device)
+            hidden = hidden * (~starts).float().view(-1, 1, 1)
+        return hidden
+
+    def predict(  # type: ignore[override]
+        self,
+        observation: dict[str, np.ndarray],
+        state: np.ndarray | None = None,
+        episode_start: np.ndarray | None = None,
+        deterministic: bool = False,
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Greedy joint actions, carrying a recurrent agent's hidden state like ``RecurrentPPO`` does.
+
+        The same actions as ``QMIX.predict(..., deterministic=True)`` for the same ``state``; use
+        ``QMIX.predict`` for exploration and PettingZoo ``{agent: obs}`` dicts.
+
+        :param observation: the adapter's Dict observation, batched or for one env.
+        :param state: hidden state returned by the last call (``None``: zeros).
+        :param episode_start: ``(n_envs,)`` True where an episode starts (its state is zeroed).
+        :param deterministic: unused: the policy is greedy (QMIX's exploration is epsilon-greedy).
+        :return: actions ``(n_envs, n_agents)`` (``(n_agents,)`` for one env) and the next hidden
+            state (``None`` for feed-forward agents).
+        """
+        if not self.recurrent:
+            return super().predict(observation, state, episode_start, deterministic)  # type: ignore[return-value]
+        self.set_training_mode(False)
+        obs_tensor, vectorized = self.obs_to_tensor(observation)
+        assert isinstance(obs_tensor, dict)
+        obs, mask = obs_tensor["obs"], obs_tensor["action_mask"].bool()
+        hidden = self.initial_hidden(state, obs.shape[0], episode_start)
+        with th.no_grad():
+            actions, hidden, _ = self.act(obs, mask, hidden)
+        actions_np, next_state = actions.cpu().numpy(), hidden.cpu().numpy()  # type: ignore[union-attr]
+        if not vectorized:
+            actions_np, next_state = actions_np[0], next_state[0]
+        return actions_np, next_state
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = True) -> th.Tensor:
         assert isinstance(observation, dict)

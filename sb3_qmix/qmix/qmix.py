@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import io
+import math
 import pathlib
+import warnings
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
@@ -16,13 +18,20 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.running_mean_std import RunningMeanStd
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule, TrainFreq, TrainFrequencyUnit
+from stable_baselines3.common.type_aliases import (
+    GymEnv,
+    MaybeCallback,
+    RolloutReturn,
+    Schedule,
+    TrainFreq,
+    TrainFrequencyUnit,
+)
 from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
-from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter
-from sb3_qmix.envs.make import make_ma_vec_env
+from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter, unpack_agent_obs
+from sb3_qmix.envs.make import is_simple_spread, make_ma_vec_env
 from sb3_qmix.qmix.ensemble import MixerEnsemble
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
 from sb3_qmix.qmix.returns import lambda_returns
@@ -38,6 +47,24 @@ DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when QMIX builds VecSimpleS
 
 def _is_pettingzoo(env: Any) -> bool:
     return isinstance(env, (ParallelEnv, AECEnv))
+
+
+def env_from_name(
+    name: str, n_envs: int | None, seed: int | None, env_kwargs: dict[str, Any] | None, vectorized: bool | None
+) -> VecEnv:
+    """The VecEnv QMIX builds from an env name (``QMIX(env=name)`` and ``QMIX.load(env=name)``).
+
+    :param name: an env name for :func:`~sb3_qmix.envs.make_ma_vec_env`.
+    :param n_envs: envs stepped together (``None``: 8 for the vectorized simple_spread, else 1).
+    :param seed: seed of the first env.
+    :param env_kwargs: keyword arguments of the env.
+    :param vectorized: use :class:`~sb3_qmix.envs.VecSimpleSpread` (``None``: for simple_spread).
+    :return: the VecEnv.
+    """
+    if vectorized is None:  # the batched port is verified against mpe2 step by step
+        vectorized = is_simple_spread(name)
+    n_envs = n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
+    return make_ma_vec_env(name, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vectorized=vectorized)
 
 
 class QMIX(OffPolicyAlgorithm):
@@ -71,11 +98,13 @@ class QMIX(OffPolicyAlgorithm):
     :param exploration_fraction: fraction of training over which epsilon decays.
     :param exploration_initial_eps: initial epsilon.
     :param exploration_final_eps: final epsilon.
-    :param max_grad_norm: gradient clipping norm.
-    :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum).
+    :param max_grad_norm: gradient clipping norm (``None``: no clipping, as in SB3).
+    :param mixer: ``"qmix"`` (monotonic hypernetwork mixer) or ``"vdn"`` (sum); kept as ``mixer_kind``
+        (the mixer module itself is ``policy.mixer``).
     :param double_q: pick next actions with the online network, evaluate them with the target.
-    :param normalize_reward: divide rewards by their running std in the TD target (EPyMARL
-        standardises rewards); predictions and logged returns stay in env units.
+    :param normalize_reward: divide rewards by their running std in the TD target (EPyMARL also
+        subtracts the mean; dividing only keeps the sign of the rewards and the meaning of a zero
+        return); predictions and logged returns stay in env units.
     :param td_lambda: TD(lambda) targets over the sampled episodes (0: one-step; pymarl2 uses ~0.6).
     :param ensemble_size: ``K`` bootstrapped mixers beside the main one (:mod:`sb3_qmix.qmix.ensemble`)
         whose std of ``Q_tot`` at the greedy joint action is ``last_uncertainty`` (1: no ensemble, no cost).
@@ -89,11 +118,12 @@ class QMIX(OffPolicyAlgorithm):
     :param expert_margin_gap: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
         utilities are trained in (rewards divided by their running std when ``normalize_reward``).
     :param max_episode_length: buffer slot length; read from the env's time limit when ``None``.
-    :param n_envs: number of envs when ``env`` is a name (ignored otherwise); default 8 for the
-        vectorized simple_spread, else 1.
-    :param env_kwargs: keyword arguments for the env when ``env`` is a name.
+    :param n_envs: number of envs when ``env`` is a name (an error otherwise: a built env has its own
+        count); default 8 for the vectorized simple_spread, else 1.
+    :param env_kwargs: keyword arguments for the env when ``env`` is a name (an error otherwise).
     :param vectorized: when ``env`` is a name, use :class:`~sb3_qmix.envs.VecSimpleSpread` (default
-        for ``"simple_spread_v3"``: same dynamics as mpe2, verified step by step, ~40x faster).
+        for ``"simple_spread_v3"`` / ``"simple_spread_v4"``: the same dynamics as mpe2, checked step by
+        step, with all envs stepped as one numpy batch).
     :param replay_buffer_kwargs: extra keyword arguments for the replay buffer.
     :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean``.
     :param tensorboard_log: TensorBoard log folder.
@@ -128,7 +158,7 @@ class QMIX(OffPolicyAlgorithm):
         exploration_fraction: float = 0.25,
         exploration_initial_eps: float = 1.0,
         exploration_final_eps: float = 0.05,
-        max_grad_norm: float = 10.0,
+        max_grad_norm: float | None = 10.0,
         mixer: str = "qmix",
         double_q: bool = True,
         normalize_reward: bool = True,
@@ -151,10 +181,14 @@ class QMIX(OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         if isinstance(env, str):
-            if vectorized is None:  # the batched port is verified against mpe2 step by step
-                vectorized = env == "simple_spread_v3"
-            n_envs = n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
-            env = make_ma_vec_env(env, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vectorized=vectorized)
+            env = env_from_name(env, n_envs, seed, env_kwargs, vectorized)
+        elif n_envs is not None or env_kwargs is not None or vectorized is not None:
+            raise ValueError(
+                "n_envs, env_kwargs and vectorized only apply when env is a name, got a built env "
+                f"({type(env).__name__}). Fix: drop them, or pass the env's name (e.g. 'simple_spread_v3')."
+            )
+        if max_grad_norm is not None and not max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm must be > 0 or None (no clipping), got {max_grad_norm}.")
         if mixer not in ("qmix", "vdn"):
             raise ValueError(f"Unknown mixer {mixer!r}. Fix: use 'qmix' or 'vdn'.")
         if isinstance(policy, str):
@@ -190,7 +224,7 @@ class QMIX(OffPolicyAlgorithm):
         self.exploration_fraction = exploration_fraction
         self.target_update_interval = target_update_interval
         self.max_grad_norm = max_grad_norm
-        self.mixer = mixer
+        self.mixer_kind = mixer
         self.double_q = double_q
         self.normalize_reward = normalize_reward
         if not 0.0 <= td_lambda <= 1.0:
@@ -215,6 +249,16 @@ class QMIX(OffPolicyAlgorithm):
         self._hidden: th.Tensor | None = None  # acting hidden state of recurrent agents, (n_envs, n_agents, H)
         if _init_setup_model:
             self._setup_model()
+
+    @property
+    def mixer(self) -> str:
+        """Deprecated name of :attr:`mixer_kind` (easy to confuse with the module ``policy.mixer``)."""
+        warnings.warn(
+            "QMIX.mixer is deprecated: the mixer's kind is QMIX.mixer_kind, the module is QMIX.policy.mixer.",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return self.mixer_kind
 
     # ------------------------------------------------------------------ setup
     @staticmethod
@@ -250,6 +294,9 @@ class QMIX(OffPolicyAlgorithm):
             return None
 
     def _setup_model(self) -> None:
+        legacy_mixer = self.__dict__.pop("mixer", None)  # saved before the rename to mixer_kind
+        if isinstance(legacy_mixer, str):
+            self.mixer_kind = legacy_mixer
         self._check_spaces()
         if self._vec_normalize_env is not None:
             raise TypeError(
@@ -268,7 +315,7 @@ class QMIX(OffPolicyAlgorithm):
         if self.ensemble_size > 1:
             self.replay_buffer_kwargs.setdefault("n_bootstrap", self.ensemble_size)
             self.replay_buffer_kwargs.setdefault("bootstrap_seed", self.seed)
-        self.policy_kwargs["mixer"] = self.mixer
+        self.policy_kwargs["mixer"] = self.mixer_kind
         super()._setup_model()
         self._setup_ensemble()
         self._convert_episodic_train_freq()
@@ -377,12 +424,7 @@ class QMIX(OffPolicyAlgorithm):
 
     def _hidden_from(self, state: np.ndarray | None, batch_size: int) -> th.Tensor | None:
         """The hidden state a caller passed as ``(B, n_agents, H)`` (zeros when ``None``); ``None`` if not recurrent."""
-        if not self.policy.recurrent:
-            return None
-        if state is None:
-            return self.policy.agent_net.initial_state(batch_size)
-        hidden = th.as_tensor(state, dtype=th.float32, device=self.device)
-        return hidden.unsqueeze(0) if hidden.dim() == 2 else hidden  # one env's (n_agents, H)
+        return self.policy.initial_hidden(state, batch_size)
 
     def predict_uncertainty(self, observation: dict[str, np.ndarray], state: np.ndarray | None = None) -> np.ndarray:
         """Ensemble std of ``Q_tot`` at the greedy joint action, in env reward units.
@@ -477,7 +519,8 @@ class QMIX(OffPolicyAlgorithm):
                 margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
             loss.backward()
-            th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
+            if self.max_grad_norm is not None:
+                th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
             policy.optimizer.step()
             if self.ensemble is not None:
                 ensemble_losses.append(self._train_ensemble(batch, q_taken.detach(), q_next, reward_scale))
@@ -527,11 +570,12 @@ class QMIX(OffPolicyAlgorithm):
             member_weights = weights.T  # (K, B)
 
         def td_targets(q_tot_next: th.Tensor) -> th.Tensor:  # (K, b, T) -> (K, b, T)
-            # Members folded into the batch axis; the loop-free form of _td_targets (same values).
+            # Members folded into the batch axis: the same lambda_returns as _td_targets, on (K * b, T).
             r, d, f, q = (x.reshape(-1, T) for x in (rewards, terminated, filled, q_tot_next))
             return lambda_returns(r, d, f, q, gamma=self.gamma, td_lambda=self.td_lambda).view(K, -1, T)
 
-        return ensemble.train_step(q_taken, q_next, states, filled, td_targets, member_weights, self.max_grad_norm)
+        max_norm = math.inf if self.max_grad_norm is None else self.max_grad_norm  # inf: no clipping
+        return ensemble.train_step(q_taken, q_next, states, filled, td_targets, member_weights, max_norm)
 
     def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """DQfD's supervised large-margin loss on the agent utilities of expert steps.
@@ -585,14 +629,12 @@ class QMIX(OffPolicyAlgorithm):
         pettingzoo_dict = "obs" not in observation
         if pettingzoo_dict:
             observation = self._from_agent_dict(observation)
+        self._check_obs_shape(observation)
         obs, mask = self._obs_tensors(observation)
         single = obs.dim() == 2
         if single:
             obs, mask = obs.unsqueeze(0), mask.unsqueeze(0)
-        hidden = self._hidden_from(state, obs.shape[0])
-        if hidden is not None and episode_start is not None:
-            starts = th.as_tensor(np.asarray(episode_start, dtype=bool).reshape(-1), device=self.device)
-            hidden = hidden * (~starts).float().view(-1, 1, 1)
+        hidden = self.policy.initial_hidden(state, obs.shape[0], episode_start)
         epsilon = 0.0 if deterministic else self.exploration_rate
         self.policy.set_training_mode(False)
         with th.no_grad():
@@ -606,6 +648,20 @@ class QMIX(OffPolicyAlgorithm):
             return {a: int(actions_np[0, i]) for i, a in enumerate(self.agent_names) if a in observation["present"]}, new_state
         return (actions_np[0] if single else actions_np), new_state
 
+    def _check_obs_shape(self, observation: dict[str, Any]) -> None:
+        """Raise a clear error when the observation is not this model's team (agents, sizes)."""
+        for key in ("obs", "action_mask"):
+            if key not in observation:
+                raise ValueError(f"The observation has no {key!r} entry. Fix: pass the adapter's Dict observation.")
+            expected = tuple(self.observation_space[key].shape)  # type: ignore[index]
+            got = tuple(np.shape(observation[key]))
+            if got[-len(expected) :] != expected or len(got) not in (len(expected), len(expected) + 1):
+                raise ValueError(
+                    f"observation[{key!r}] has shape {got}; this model expects {expected} for one env or "
+                    f"(n_envs, {', '.join(map(str, expected))}) for a batch ({expected[0]} agents). Fix: pass "
+                    "observations of the env the model was trained on (the same number of agents)."
+                )
+
     def _from_agent_dict(self, agent_obs: dict[str, Any]) -> dict[str, Any]:
         if self.agent_names is None:
             raise ValueError("This model does not know its agents' names. Fix: pass the adapter's Dict observation.")
@@ -616,18 +672,11 @@ class QMIX(OffPolicyAlgorithm):
         n_actions = int(self.action_space.nvec[0])  # type: ignore[attr-defined]
         obs = np.zeros((n_agents, obs_dim), dtype=np.float32)
         mask = np.zeros((n_agents, n_actions), dtype=np.int8)
+        every_action = np.ones(n_actions, dtype=np.int8)  # the model does not know each agent's own count
         for i, agent in enumerate(self.agent_names):
             if agent in agent_obs:
-                raw = agent_obs[agent]
-                if isinstance(raw, dict) and "action_mask" in raw:
-                    own = np.asarray(raw["action_mask"], dtype=np.int8).reshape(-1)
-                    mask[i, : own.shape[0]] = own
-                    raw = raw["observation"]
-                else:
-                    mask[i] = 1
-                flat = np.asarray(raw, dtype=np.float32).reshape(-1)
-                obs[i, : flat.shape[0]] = flat
-            else:
+                obs[i], mask[i] = unpack_agent_obs(agent_obs[agent], obs_dim, every_action)
+            else:  # an agent that left: only the no-op, as the adapter does
                 mask[i, NO_OP] = 1
         return {"obs": obs, "action_mask": mask, "present": set(agent_obs)}
 
@@ -649,14 +698,36 @@ class QMIX(OffPolicyAlgorithm):
         custom_objects: dict[str, Any] | None = None,
         print_system_info: bool = False,
         force_reset: bool = True,
+        n_envs: int | None = None,
+        env_kwargs: dict[str, Any] | None = None,
+        vectorized: bool | None = None,
         **kwargs: Any,
     ) -> SelfQMIX:
         """Load a saved model; ``env`` may also be a PettingZoo env or an env name.
 
+        :param path: the saved model.
+        :param env: the env to train or predict on (``None``: predict only), a PettingZoo
+            ``ParallelEnv``, or a name built as ``QMIX(env=name)`` builds it.
+        :param device: torch device.
+        :param custom_objects: see SB3's ``load``.
+        :param print_system_info: see SB3's ``load``.
+        :param force_reset: reset the env before training (SB3's default).
+        :param n_envs: number of envs when ``env`` is a name (default as in :class:`QMIX`).
+        :param env_kwargs: keyword arguments of the env when ``env`` is a name.
+        :param vectorized: use :class:`~sb3_qmix.envs.VecSimpleSpread` when ``env`` is a name.
+        :param kwargs: attributes to set on the loaded model (SB3's ``load``).
         :return: the model.
+        :raises ValueError: when ``n_envs``, ``env_kwargs`` or ``vectorized`` come without an env name,
+            or when the env does not match the saved model.
         """
         if isinstance(env, str):
-            env = make_ma_vec_env(env)
+            env = env_from_name(env, n_envs, kwargs.get("seed"), env_kwargs, vectorized)
+        elif n_envs is not None or env_kwargs is not None or vectorized is not None:
+            given = "no env" if env is None else f"a built env ({type(env).__name__})"
+            raise ValueError(
+                f"n_envs, env_kwargs and vectorized only apply when env is a name, got {given}. Fix: pass the "
+                "env's name (e.g. env='simple_spread_v3', n_envs=4), or build the env with those settings yourself."
+            )
         try:
             return super().load(path, env, device, custom_objects, print_system_info, force_reset, **kwargs)  # type: ignore[arg-type]
         except ValueError as exc:
@@ -679,8 +750,21 @@ class QMIX(OffPolicyAlgorithm):
     ) -> SelfQMIX:
         """Train for ``total_timesteps`` env steps (one step of one env = one joint transition).
 
+        SB3 resets the envs at the start when ``reset_num_timesteps`` or when there is no last
+        observation (a new env from ``set_env``, or a callback stopped the last call): the episodes
+        then open in the replay buffer are closed, and recurrent agents start from a zero hidden
+        state. Otherwise the episodes go on where the last call left them.
+
+        :param total_timesteps: env steps to train for.
+        :param callback: SB3 callback(s).
+        :param log_interval: episodes between two ``rollout/`` logs.
+        :param tb_log_name: TensorBoard run name.
+        :param reset_num_timesteps: start counting steps (and the exploration schedule) from 0.
+        :param progress_bar: show a tqdm/rich progress bar.
         :return: the trained model.
         """
+        if reset_num_timesteps or self._last_obs is None:
+            self._end_episodes()
         return super().learn(
             total_timesteps=total_timesteps,
             callback=callback,
@@ -689,3 +773,23 @@ class QMIX(OffPolicyAlgorithm):
             reset_num_timesteps=reset_num_timesteps,
             progress_bar=progress_bar,
         )
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> RolloutReturn:  # type: ignore[override]
+        """SB3's rollout loop; when a callback stops it, the open episodes end there.
+
+        SB3 asks the callback after ``env.step`` and before the transition is stored, so the envs
+        are one step past ``_last_obs``: continuing those episodes would splice them. The envs are
+        reset by the next ``learn`` instead.
+        """
+        rollout = super().collect_rollouts(*args, **kwargs)
+        if not rollout.continue_training:
+            self._end_episodes()
+            self._last_obs = None  # type: ignore[assignment]  # the next learn() resets the envs
+        return rollout
+
+    def _end_episodes(self) -> None:
+        """Close the buffer's open episodes and forget the acting hidden state (the envs are about to reset)."""
+        if getattr(self, "replay_buffer", None) is not None:
+            self.replay_buffer.end_open_episodes()
+            self.replay_buffer.pending_expert = None
+        self._hidden = None  # _setup_learn starts recurrent agents from zeros

@@ -9,7 +9,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from sb3_qmix import QMIX
 from sb3_qmix.envs import make_ma_vec_env
 
-FAST = dict(learning_starts=30, train_freq=5, batch_size=4, buffer_size=1_000, target_update_interval=50, policy_kwargs=dict(hidden_dim=16))
+FAST = dict(learning_starts=30, train_freq=5, batch_size=4, buffer_size=1_000, policy_kwargs=dict(hidden_dim=16))
 EPISODE = 10  # steps per episode of spread()
 MAX_STEP = 0.5  # an agent moves at most ~0.2 per simple_spread step; a reset puts it anywhere in [-1, 1]^2
 

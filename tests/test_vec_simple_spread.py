@@ -1,4 +1,4 @@
-"""VecSimpleSpread against the installed mpe2's simple_spread (v3 or v4: physics, observations, rewards, episode ends) and the VecEnv API."""
+"""VecSimpleSpread against the installed mpe2's simple_spread (v3 or v4): physics, observations, rewards, VecEnv API."""
 
 from __future__ import annotations
 

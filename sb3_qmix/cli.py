@@ -22,6 +22,18 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict
 
 AddParser = Callable[[argparse._SubParsersAction], argparse.ArgumentParser]
+
+
+class DefaultsHelpFormatter(argparse.HelpFormatter):
+    """Append ``(default: X)`` to an option's help, unless it has no default (None, False) or names it already."""
+
+    def _get_help_string(self, action: argparse.Action) -> str | None:
+        text = action.help or ""
+        if action.default in (None, False, [], argparse.SUPPRESS) or "default" in text.lower():
+            return text
+        if not action.option_strings and action.nargs not in ("?", "*"):
+            return text  # a required positional has no default
+        return f"{text} (default: %(default)s)"
 _REGISTERED: list[AddParser] = []
 
 
@@ -62,6 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     seen: set[str] = set()
     for add_parser in _command_modules() + _REGISTERED:
         sub = add_parser(subparsers)
+        sub.formatter_class = DefaultsHelpFormatter
         if sub.prog.split()[-1] in seen:
             raise RuntimeError(f"sb3-qmix subcommand {sub.prog.split()[-1]!r} is registered twice")
         seen.add(sub.prog.split()[-1])
@@ -105,7 +118,7 @@ def add_collect(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
     parser.add_argument("--planner", choices=("astar", "hungarian"), default="astar", help="the expert")
     parser.add_argument("--explore", type=float, default=0.1, help="probability an agent executes a random action")
     parser.add_argument("--scale", type=float, default=10.0, help="prompt numbers are round(value * scale)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the envs and the exploration")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run_collect)
     return parser
@@ -148,14 +161,14 @@ def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPar
     parser.add_argument("dataset", help="JSONL file written by `sb3-qmix collect`")
     parser.add_argument("-o", "--output-dir", default="lora-planner", help="where the adapter is saved")
     parser.add_argument("--base-model", default=None, help="hub id or folder (default: Gemma 3 270M from PyPI, offline)")
-    parser.add_argument("--lora-r", type=int, default=16)
-    parser.add_argument("--lora-alpha", type=int, default=32)
-    parser.add_argument("--lora-dropout", type=float, default=0.05)
+    parser.add_argument("--lora-r", type=int, default=16, help="LoRA rank (width of the low-rank update)")
+    parser.add_argument("--lora-alpha", type=int, default=32, help="LoRA scaling: the update is multiplied by alpha / r")
+    parser.add_argument("--lora-dropout", type=float, default=0.05, help="dropout on the LoRA input")
     parser.add_argument("--target-modules", nargs="+", default=None, help="module names (default: attention + MLP)")
-    parser.add_argument("--epochs", type=float, default=1.0)
+    parser.add_argument("--epochs", type=float, default=1.0, help="passes over the training records")
     parser.add_argument("--max-steps", type=int, default=-1, help="stop after this many steps (-1: use --epochs)")
-    parser.add_argument("--learning-rate", type=float, default=2e-4)
-    parser.add_argument("--batch-size", type=int, default=4)
+    parser.add_argument("--learning-rate", type=float, default=2e-4, help="AdamW learning rate of the adapter")
+    parser.add_argument("--batch-size", type=int, default=4, help="records per training step")
     parser.add_argument("--eval-fraction", type=float, default=0.1, help="records held out for evaluation")
     parser.add_argument("--eval-dataset", default=None, help="JSONL of held-out records (replaces --eval-fraction)")
     parser.add_argument(
@@ -165,8 +178,8 @@ def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPar
     parser.add_argument("--scale", type=float, default=10.0, help="the --scale the dataset was collected with")
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA when available)")
     parser.add_argument("--dtype", default="float32", help="float32, bfloat16 (fastest on CPUs with AMX), float16")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=None, help="torch threads")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the split, the adapter's init and the data order")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own count)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run_finetune)
     return parser

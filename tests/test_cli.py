@@ -30,6 +30,35 @@ def test_subcommand_help(command, capsys):
         assert option in out, f"{command} --help does not mention {option}"
 
 
+def _subparsers():
+    import argparse
+
+    from sb3_qmix.cli import build_parser
+
+    action = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+@pytest.mark.parametrize("command", sorted(SUBCOMMANDS))
+def test_every_option_has_help_and_shows_its_default(command):
+    parser = _subparsers()[command]
+    text = " ".join(parser.format_help().split())  # argparse wraps long lines
+    for action in parser._actions:
+        assert action.help, f"{command} {action.option_strings or action.dest} has no help text"
+        if action.option_strings and action.default not in (None, False, [], "==SUPPRESS=="):
+            assert f"default: {action.default}" in text or "default" in action.help.lower(), (
+                f"{command} --help shows no default for {action.option_strings}"
+            )
+
+
+def test_defaults_the_review_found_missing_are_shown():
+    parsers = _subparsers()
+    for command, shown in [("eval", "(default: 10)"), ("train", "(default: runs/qmix)"),
+                           ("collect", "(default: expert_dataset.jsonl)"), ("collect", "(default: 1000)"),
+                           ("finetune", "LoRA rank (width of the low-rank update) (default: 16)")]:  # fmt: skip
+        assert shown in " ".join(parsers[command].format_help().split()), (command, shown)
+
+
 def test_top_level_help_and_no_command(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--help"])

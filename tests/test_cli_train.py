@@ -44,3 +44,42 @@ def test_train_command_with_config_and_overrides(tmp_path, capsys):
     assert model.policy_kwargs["rnn_type"] == "lstm" and model.policy_kwargs["hidden_dim"] == 4
     steps = [line.split(",")[0] for line in (tmp_path / "log" / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["0", "200", "400"]
+
+
+# ---------------------------------------------------------------------------------------------
+# terminal output, the log dir, TensorBoard
+# ---------------------------------------------------------------------------------------------
+
+TINY_RUN = ["train", "--policy", "MlpPolicy", "--total-timesteps", "1000", "--eval-freq", "250", "--eval-episodes", "1",
+            "--set", "eval.episodes=1", "algorithm.learning_starts=200", "policy_kwargs.hidden_dim=8"]  # fmt: skip
+
+
+def test_train_with_progress_prints_one_line_per_evaluation_and_no_tables(tmp_path, capsys):
+    assert main([*TINY_RUN, "--progress", "--log-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "rollout/" not in out and "eval/" not in out, "no logger tables around the progress bar"
+    evals = [line for line in out.splitlines() if line.startswith("eval at ")]
+    assert len(evals) == 5 and evals[-1].startswith("eval at 1000 steps: return ")  # 0, 250, ..., 1000
+
+
+def test_train_without_progress_prints_about_ten_tables(tmp_path, capsys):
+    assert main([*TINY_RUN, "--log-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    tables = out.count("| rollout/")
+    assert 5 <= tables <= 11 and "| eval/" not in out  # 1000 steps = 40 episodes, a table every 4
+
+
+def test_train_into_an_existing_log_dir_says_model_zip_is_replaced(tmp_path, capsys):
+    (tmp_path / "model.zip").write_bytes(b"an earlier model")
+    assert main([*TINY_RUN, "--total-timesteps", "300", "--log-dir", str(tmp_path)]) == 0
+    assert f"{tmp_path / 'model.zip'} exists and is replaced" in capsys.readouterr().out
+
+
+def test_train_without_tensorboard_says_so_once_with_the_install_command(tmp_path, capsys, monkeypatch):
+    import sb3_qmix.experiments.tensorboard as tb
+
+    monkeypatch.setattr(tb, "tensorboard_available", lambda: False)
+    assert main([*TINY_RUN, "--total-timesteps", "300", "--log-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert out.count("TensorBoard is not installed") == 1 and "pip install tensorboard" in out
+    assert not list(tmp_path.glob("QMIX_*")), "no TensorBoard run folder"

@@ -29,14 +29,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml", help="experiment config (YAML)")
     parser.add_argument("--env", default=None, help="mpe2 name, built-in name or package.module:factory")
     parser.add_argument("--n-agents", type=int, default=None, help="N for simple_spread (default 3)")
-    parser.add_argument("--policy", default=None, choices=POLICIES)
+    parser.add_argument("--policy", default=None, choices=POLICIES, help="agent network (built-in config: AttnPolicy)")
     parser.add_argument("--total-timesteps", type=int, default=None, help="env steps (built-in config: 200000)")
     parser.add_argument("--seed", type=int, default=None, help="random seed (built-in config: 0)")
-    parser.add_argument("--log-dir", default="runs/qmix", help="where model.zip, eval.csv and TensorBoard logs go")
+    parser.add_argument(
+        "--log-dir", default="runs/qmix",
+        help="where model.zip, eval.csv and TensorBoard logs (with tensorboard installed) go; an earlier model.zip is replaced",
+    )  # fmt: skip
     parser.add_argument("--eval-episodes", type=int, default=None, help="episodes of the final evaluation (default 100)")
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between points of eval.csv (0: no curve)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest for these small nets)")
-    parser.add_argument("--progress", action="store_true", help="show a progress bar")
+    parser.add_argument(
+        "--progress", action="store_true",
+        help="show a progress bar and one line per evaluation (the rollout/ tables then go to TensorBoard only)",
+    )  # fmt: skip
     parser.add_argument(
         "--set", nargs="+", default=[], metavar="KEY=VALUE", dest="overrides",
         help="override config entries, e.g. algorithm.learning_rate=5e-4 policy_kwargs.embed_dim=64",
@@ -88,6 +94,24 @@ def build_config(args: argparse.Namespace) -> Any:
     return config
 
 
+def _quiet_logger(model: Any, tensorboard_log: str | None, progress: bool, total_timesteps: int) -> int:
+    """Give ``model`` a logger whose terminal output fits a screen; return the ``log_interval`` to train with.
+
+    With a progress bar, the ``rollout/`` tables go to TensorBoard only (every 100 episodes);
+    without one, about 10 tables are printed over the run.
+    """
+    from stable_baselines3.common.logger import HumanOutputFormat
+    from stable_baselines3.common.utils import configure_logger
+
+    if progress:
+        logger = configure_logger(model.verbose, tensorboard_log, "QMIX", reset_num_timesteps=True)
+        logger.output_formats = [f for f in logger.output_formats if not isinstance(f, HumanOutputFormat)]
+        model.set_logger(logger)
+        return 100
+    episodes = total_timesteps // max(int(model.max_episode_length or 1), 1)
+    return max(episodes // 10, 1)
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the training job.
 
@@ -108,15 +132,17 @@ def run(args: argparse.Namespace) -> int:
     from sb3_qmix.envs.mpe2_versions import is_simple_spread
     from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
     from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return
+    from sb3_qmix.experiments.tensorboard import TENSORBOARD_MISSING, tensorboard_available
     from sb3_qmix.planners import RandomPlanner
 
     th.set_num_threads(args.threads)
     os.makedirs(args.log_dir, exist_ok=True)
-    try:  # TensorBoard logs only where it is installed (the `dev` extra brings it)
-        import tensorboard  # noqa: F401
-
-        tensorboard_log: str | None = args.log_dir
-    except ImportError:
+    path = os.path.join(args.log_dir, "model.zip")
+    if os.path.exists(path):
+        print(f"Note: {path} exists and is replaced at the end of this run. Fix: pass another --log-dir to keep it.")
+    tensorboard_log: str | None = args.log_dir
+    if not tensorboard_available():
+        print(TENSORBOARD_MISSING)
         tensorboard_log = None
     try:
         expert = make_expert_callback(config, verbose=1)
@@ -133,18 +159,19 @@ def run(args: argparse.Namespace) -> int:
         curve = EvalCurveCallback(
             make_eval_env(config), config.eval.freq, config.eval.episodes, csv_path=curve_path,
             eval_seed=config.eval.seed, expert_callback=expert, deterministic=config.eval.deterministic,
+            verbose=1, print_table=False,
         )  # fmt: skip
         callbacks.append(curve)
     expert_text = f" with the {config.expert.planner} expert" if config.expert is not None else ""
     print(
         f"Training QMIX {config.policy} on {config.env} for {config.total_timesteps} steps ({model.n_envs} envs){expert_text}"
     )
+    log_interval = _quiet_logger(model, tensorboard_log, args.progress, config.total_timesteps)
     start = time.perf_counter()
-    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=100)
+    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=log_interval)
     seconds = time.perf_counter() - start
     curve_seconds = seconds - curve.train_time if curve is not None else 0.0
     seconds -= curve_seconds  # training throughput, without the evaluation curve's episodes
-    path = os.path.join(args.log_dir, "model.zip")
     model.save(path)
 
     # Evaluate on the env itself (PettingZoo, not the vectorized port), the same seeds for every policy.

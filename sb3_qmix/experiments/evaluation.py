@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.logger import HumanOutputFormat
 from stable_baselines3.common.vec_env import VecEnv
 
 CSV_COLUMNS = ("timesteps", "mean_return", "std_return", "query_rate", "n_queries", "wall_time", "train_time")
@@ -76,7 +77,9 @@ class EvalCurveCallback(BaseCallback):
     :param deterministic: greedy actions.
     :param wall_time_offset: seconds already spent before this ``learn`` call (a resumed run).
     :param train_time_offset: training seconds already spent before this ``learn`` call.
-    :param verbose: 1 prints each evaluation.
+    :param verbose: 1 prints each evaluation on one line.
+    :param print_table: also print the logger's table at each evaluation (where the logger writes to
+        stdout); ``False`` keeps evaluations to their one line and the table to the other outputs.
     """
 
     def __init__(
@@ -91,8 +94,10 @@ class EvalCurveCallback(BaseCallback):
         wall_time_offset: float = 0.0,
         train_time_offset: float = 0.0,
         verbose: int = 0,
+        print_table: bool = True,
     ) -> None:
         super().__init__(verbose)
+        self.print_table = print_table
         if eval_freq < 0 or n_eval_episodes < 1:
             raise ValueError(f"need eval_freq >= 0 and n_eval_episodes >= 1, got {eval_freq}, {n_eval_episodes}.")
         self.eval_env = eval_env
@@ -182,13 +187,23 @@ class EvalCurveCallback(BaseCallback):
         self.logger.record("eval/std_return", row["std_return"])
         self.logger.record("eval/query_rate", row["query_rate"])
         self.logger.record("time/wall_time", row["wall_time"])
-        self.logger.dump(self.num_timesteps)
+        self._dump()
         if self.verbose >= 1:
             print(
                 f"eval at {row['timesteps']} steps: return {mean:.2f} +/- {std:.2f}, "
                 f"query rate {row['query_rate']:.3f}, {row['wall_time']:.0f} s",
                 flush=True,
             )
+
+    def _dump(self) -> None:
+        """Write the logger's values at this step (TensorBoard, CSV, and stdout when ``print_table``)."""
+        formats = self.logger.output_formats
+        if not self.print_table:
+            self.logger.output_formats = [f for f in formats if not isinstance(f, HumanOutputFormat)]
+        try:
+            self.logger.dump(self.num_timesteps)
+        finally:
+            self.logger.output_formats = formats
 
     def _rewrite(self) -> None:
         assert self.csv_path is not None

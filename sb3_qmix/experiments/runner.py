@@ -38,6 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from sb3_qmix.experiments.config import ConfigError, ExperimentConfig, Suite, read_yaml, save_config
+from sb3_qmix.experiments.tensorboard import tensorboard_available
 
 RESULT_FILE = "result.json"
 REFERENCES_FILE = "references.json"
@@ -116,14 +117,6 @@ def _write_json(data: Any, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def _tensorboard_available() -> bool:
-    try:
-        import tensorboard  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
 # ---------------------------------------------------------------------------------------------
 # one run (in a worker process, or in this one with workers=1)
 # ---------------------------------------------------------------------------------------------
@@ -190,7 +183,7 @@ def _train(job: RunJob) -> dict[str, Any]:
         assert config.expert is not None
         config.expert.callback_kwargs["record_path"] = str(run_dir / record_path)  # one file per run, in its folder
 
-    tensorboard_log = str(run_dir) if _tensorboard_available() else None
+    tensorboard_log = str(run_dir) if tensorboard_available() else None
     expert = make_expert_callback(config, verbose=job.verbose)
     state: dict[str, Any] = {}
     if checkpoint is None:

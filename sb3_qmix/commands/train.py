@@ -34,7 +34,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("--seed", type=int, default=None, help="random seed (built-in config: 0)")
     parser.add_argument(
         "--log-dir", default="runs/qmix",
-        help="where model.zip, eval.csv and TensorBoard logs (with tensorboard installed) go; an earlier model.zip is replaced",
+        help="where model.zip, eval.csv and TensorBoard logs (if tensorboard is installed) go; a model.zip there is replaced",
     )  # fmt: skip
     parser.add_argument("--eval-episodes", type=int, default=None, help="episodes of the final evaluation (default 100)")
     parser.add_argument("--eval-freq", type=int, default=None, help="env steps between points of eval.csv (0: no curve)")
@@ -166,9 +166,9 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"Training QMIX {config.policy} on {config.env} for {config.total_timesteps} steps ({model.n_envs} envs){expert_text}"
     )
-    log_interval = _quiet_logger(model, tensorboard_log, args.progress, config.total_timesteps)
+    interval = _quiet_logger(model, tensorboard_log, args.progress, config.total_timesteps)
     start = time.perf_counter()
-    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=log_interval)
+    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=interval)
     seconds = time.perf_counter() - start
     curve_seconds = seconds - curve.train_time if curve is not None else 0.0
     seconds -= curve_seconds  # training throughput, without the evaluation curve's episodes

@@ -168,3 +168,23 @@ def test_collect_then_finetune_from_the_command_line(tmp_path):
         "--batch-size", "4", "--eval-fraction", "0.25", "--loss-on", "actions", "--no-progress", "--threads", "1",
     ])  # fmt: skip
     assert code == 0 and (out / "adapter_config.json").exists()
+
+
+def test_gif_caption_sits_above_the_arena_and_names_no_uncertainty_without_an_ensemble(tmp_path):
+    from PIL import Image
+
+    from sb3_qmix import QMIX
+    from sb3_qmix.envs import ParallelEnvAdapter, make_parallel_env
+    from sb3_qmix.experiments.rendering import UncertaintyGatedPolicy, caption_height, record_episode_gif
+
+    model = QMIX("MlpPolicy", "simple_spread_v3", n_envs=1, env_kwargs=dict(N=2), policy_kwargs=dict(hidden_dim=8))
+    gif = tmp_path / "plain.gif"
+    recording = record_episode_gif(UncertaintyGatedPolicy(model), "simple_spread_v3", gif, env_kwargs=dict(N=2), seed=3)
+    assert recording.uncertainty == [], "no ensemble: no uncertainty to show"
+    adapter = ParallelEnvAdapter(make_parallel_env("simple_spread_v3", dict(N=2, render_mode="rgb_array")))
+    adapter.reset(seed=3)
+    arena = adapter.render()  # the first frame, before any action
+    image = Image.open(gif).convert("RGB")
+    band = caption_height(arena.shape[0])
+    assert image.size == (arena.shape[1], arena.shape[0] + band), "the band is added, not drawn over the arena"
+    np.testing.assert_array_equal(np.asarray(image)[band:], arena[..., :3])

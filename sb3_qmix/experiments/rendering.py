@@ -4,8 +4,9 @@
 uncertainty (``model.predict_uncertainty``) exceeds a fixed threshold: there the expert planner
 chooses the joint action, as :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` does
 while training. :func:`record_episode_gif` plays one episode of the PettingZoo env built with
-``render_mode="rgb_array"`` and writes its frames to a GIF with Pillow, marking (red border and
-label) the frames whose action came from the expert.
+``render_mode="rgb_array"`` and writes its frames to a GIF with Pillow, each under a caption band
+(step, return, and the uncertainty when the model has an ensemble) that leaves the arena uncovered,
+marking (red border and label) the frames whose action came from the expert.
 """
 
 from __future__ import annotations
@@ -81,7 +82,7 @@ class EpisodeRecording:
     :param n_frames: frames in it.
     :param team_return: the episode's team return.
     :param expert_steps: the steps whose action came from the expert.
-    :param uncertainty: the ensemble uncertainty at each step.
+    :param uncertainty: the ensemble uncertainty at each step (empty without an ensemble).
     """
 
     path: str
@@ -91,23 +92,29 @@ class EpisodeRecording:
     uncertainty: list[float] = field(default_factory=list)
 
 
+def caption_height(frame_height: int) -> int:
+    """:return: height in pixels of the caption band put above a frame of ``frame_height`` pixels."""
+    return max(12, frame_height // 30) + 16
+
+
 def _annotate(frame: np.ndarray, text: str, expert: bool) -> Any:
+    """The frame under a white caption band (added above it, so no part of the arena is covered)."""
     from PIL import Image, ImageDraw, ImageFont
 
-    image = Image.fromarray(np.ascontiguousarray(frame[..., :3]).astype(np.uint8))
+    arena = Image.fromarray(np.ascontiguousarray(frame[..., :3]).astype(np.uint8))
+    width, height = arena.size
+    band = caption_height(height)
+    image = Image.new("RGB", (width, height + band), (255, 255, 255))
+    image.paste(arena, (0, band))
     draw = ImageDraw.Draw(image)
-    width, height = image.size
-    size = max(12, height // 30)
     try:
-        font = ImageFont.load_default(size=size)
+        font = ImageFont.load_default(size=band - 16)
     except TypeError:  # Pillow < 10.1
         font = ImageFont.load_default()
     if expert:
         border = max(4, width // 80)
-        draw.rectangle([0, 0, width - 1, height - 1], outline=EXPERT_COLOUR, width=border)
+        draw.rectangle([0, 0, width - 1, height + band - 1], outline=EXPERT_COLOUR, width=border)
         text += "   EXPERT"
-    box = draw.textbbox((10, 8), text, font=font)
-    draw.rectangle([box[0] - 4, box[1] - 3, box[2] + 4, box[3] + 3], fill=(255, 255, 255))
     draw.text((10, 8), text, fill=EXPERT_COLOUR if expert else (0, 0, 0), font=font)
     return image
 
@@ -148,6 +155,8 @@ def record_episode_gif(
             f"{env!r} cannot render frames (render_mode='rgb_array'): {exc}. Fix: --render needs an mpe2 env."
         ) from exc
     gated = isinstance(policy, UncertaintyGatedPolicy)
+    # Without an ensemble the uncertainty is 0 by definition: say nothing rather than "uncertainty 0".
+    show_uncertainty = gated and getattr(policy.model, "ensemble", None) is not None
     obs, _ = adapter.reset(seed=seed)
     state, start = None, True
     images, expert_steps, uncertainties = [], [], []
@@ -161,7 +170,7 @@ def record_episode_gif(
         start = False
         expert = bool(policy.last_expert[0]) if gated else False
         label = f"step {t}   return {total:.1f}"
-        if gated:
+        if show_uncertainty:
             uncertainty = float(policy.last_uncertainty[0])
             uncertainties.append(uncertainty)
             label += f"   uncertainty {uncertainty:.3g}"

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 
+import torch
 from stable_baselines3.common.evaluation import evaluate_policy
 
 from sb3_qmix import QMIX
@@ -24,7 +25,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--embed-dim", type=int, default=32, help="attention token width")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--save-path", default="qmix_simple_spread", help="where model.save writes (.zip added)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (one is fastest for these small nets)")
     args = parser.parse_args(argv)
+
+    torch.set_num_threads(args.threads)  # torch's default, one thread per core, is slower here (benchmarks/threads.py)
 
     # From the name "simple_spread_v3" QMIX builds the batched VecSimpleSpread (8 envs unless
     # n_envs says otherwise); AttnPolicy reads the entity layout of simple_spread from the env.

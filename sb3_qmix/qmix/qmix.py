@@ -494,7 +494,7 @@ class QMIX(OffPolicyAlgorithm):
         optimizers = [self.policy.optimizer] + ([self.ensemble.optimizer] if self.ensemble is not None else [])
         self._update_learning_rate(optimizers)
         policy = self.policy
-        reward_scale = 1.0 / float(np.sqrt(self.reward_rms.var + 1e-8)) if self.normalize_reward else 1.0
+        reward_scale = 1.0 / self._q_unit()  # rewards in the TD target are in trained Q units
         losses, q_taken_means, td_abs, margin_losses, ensemble_losses = [], [], [], [], []
         for _ in range(gradient_steps):
             batch = self.replay_buffer.sample(batch_size)

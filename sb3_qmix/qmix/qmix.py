@@ -31,7 +31,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter, unpack_agent_obs
-from sb3_qmix.envs.make import is_simple_spread, make_ma_vec_env
+from sb3_qmix.envs.make import make_ma_vec_env
+from sb3_qmix.envs.mpe2_versions import is_simple_spread
 from sb3_qmix.qmix.ensemble import MixerEnsemble
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
 from sb3_qmix.qmix.returns import lambda_returns

@@ -708,21 +708,23 @@ class QMIX(OffPolicyAlgorithm):
 
         :param path: the saved model.
         :param env: the env to train or predict on (``None``: predict only), a PettingZoo
-            ``ParallelEnv``, or a name built as ``QMIX(env=name)`` builds it.
+            ``ParallelEnv``, or a name for :func:`~sb3_qmix.envs.make_ma_vec_env`.
         :param device: torch device.
         :param custom_objects: see SB3's ``load``.
         :param print_system_info: see SB3's ``load``.
         :param force_reset: reset the env before training (SB3's default).
-        :param n_envs: number of envs when ``env`` is a name (default as in :class:`QMIX`).
+        :param n_envs: number of envs when ``env`` is a name (default 1, or 8 with ``vectorized``).
         :param env_kwargs: keyword arguments of the env when ``env`` is a name.
-        :param vectorized: use :class:`~sb3_qmix.envs.VecSimpleSpread` when ``env`` is a name.
+        :param vectorized: build :class:`~sb3_qmix.envs.VecSimpleSpread` from a simple_spread name
+            (default ``False``: the PettingZoo env itself, unlike ``QMIX(env=name)``).
         :param kwargs: attributes to set on the loaded model (SB3's ``load``).
         :return: the model.
         :raises ValueError: when ``n_envs``, ``env_kwargs`` or ``vectorized`` come without an env name,
             or when the env does not match the saved model.
         """
         if isinstance(env, str):
-            env = env_from_name(env, n_envs, kwargs.get("seed"), env_kwargs, vectorized)
+            # vectorized=False by default: a loaded model is mostly evaluated, on the PettingZoo env itself.
+            env = env_from_name(env, n_envs, kwargs.get("seed"), env_kwargs, bool(vectorized))
         elif n_envs is not None or env_kwargs is not None or vectorized is not None:
             given = "no env" if env is None else f"a built env ({type(env).__name__})"
             raise ValueError(

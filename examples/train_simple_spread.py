@@ -28,7 +28,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads (one is fastest for these small nets)")
     args = parser.parse_args(argv)
 
-    torch.set_num_threads(args.threads)  # torch's default, one thread per core, is slower here (benchmarks/threads.py)
+    torch.set_num_threads(args.threads)  # torch's default, one per core, mostly adds contention (benchmarks/threads.py)
 
     # From the name "simple_spread_v3" QMIX builds the batched VecSimpleSpread (8 envs unless
     # n_envs says otherwise); AttnPolicy reads the entity layout of simple_spread from the env.

@@ -30,6 +30,35 @@ def test_subcommand_help(command, capsys):
         assert option in out, f"{command} --help does not mention {option}"
 
 
+def _subparsers():
+    import argparse
+
+    from sb3_qmix.cli import build_parser
+
+    action = next(a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices
+
+
+@pytest.mark.parametrize("command", sorted(SUBCOMMANDS))
+def test_every_option_has_help_and_shows_its_default(command):
+    parser = _subparsers()[command]
+    text = " ".join(parser.format_help().split())  # argparse wraps long lines
+    for action in parser._actions:
+        assert action.help, f"{command} {action.option_strings or action.dest} has no help text"
+        if action.option_strings and action.default not in (None, False, [], "==SUPPRESS=="):
+            assert f"default: {action.default}" in text or "default" in action.help.lower(), (
+                f"{command} --help shows no default for {action.option_strings}"
+            )
+
+
+def test_defaults_the_review_found_missing_are_shown():
+    parsers = _subparsers()
+    for command, shown in [("eval", "(default: 10)"), ("train", "(default: runs/qmix)"),
+                           ("collect", "(default: expert_dataset.jsonl)"), ("collect", "(default: 1000)"),
+                           ("finetune", "LoRA rank (width of the low-rank update) (default: 16)")]:  # fmt: skip
+        assert shown in " ".join(parsers[command].format_help().split()), (command, shown)
+
+
 def test_top_level_help_and_no_command(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--help"])
@@ -139,3 +168,23 @@ def test_collect_then_finetune_from_the_command_line(tmp_path):
         "--batch-size", "4", "--eval-fraction", "0.25", "--loss-on", "actions", "--no-progress", "--threads", "1",
     ])  # fmt: skip
     assert code == 0 and (out / "adapter_config.json").exists()
+
+
+def test_gif_caption_sits_above_the_arena_and_names_no_uncertainty_without_an_ensemble(tmp_path):
+    from PIL import Image
+
+    from sb3_qmix import QMIX
+    from sb3_qmix.envs import ParallelEnvAdapter, make_parallel_env
+    from sb3_qmix.experiments.rendering import UncertaintyGatedPolicy, caption_height, record_episode_gif
+
+    model = QMIX("MlpPolicy", "simple_spread_v3", n_envs=1, env_kwargs=dict(N=2), policy_kwargs=dict(hidden_dim=8))
+    gif = tmp_path / "plain.gif"
+    recording = record_episode_gif(UncertaintyGatedPolicy(model), "simple_spread_v3", gif, env_kwargs=dict(N=2), seed=3)
+    assert recording.uncertainty == [], "no ensemble: no uncertainty to show"
+    adapter = ParallelEnvAdapter(make_parallel_env("simple_spread_v3", dict(N=2, render_mode="rgb_array")))
+    adapter.reset(seed=3)
+    arena = adapter.render()  # the first frame, before any action
+    image = Image.open(gif).convert("RGB")
+    band = caption_height(arena.shape[0])
+    assert image.size == (arena.shape[1], arena.shape[0] + band), "the band is added, not drawn over the arena"
+    np.testing.assert_array_equal(np.asarray(image)[band:], arena[..., :3])

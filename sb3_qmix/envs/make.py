@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import os
-import pkgutil
 from collections.abc import Callable
 from typing import Any
 
@@ -14,20 +13,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.gymma import gymma_factory
+from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, mpe2_names, resolve_mpe2_name
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
 EnvSpec = str | Callable[..., ParallelEnv] | ParallelEnv
 
 # Envs shipped with this package, addressed by name like the mpe2 ones.
 BUILTIN_ENVS = {"two_step_v0": "sb3_qmix.envs.two_step:parallel_env"}
-
-
-def _mpe2_names() -> list[str]:
-    try:
-        import mpe2
-    except ImportError:
-        return []
-    return sorted(m.name for m in pkgutil.iter_modules(mpe2.__path__) if m.name.endswith(tuple("0123456789")))
 
 
 def _import_factory(path: str) -> Callable[..., Any]:
@@ -53,7 +45,9 @@ def _importable(module: str) -> bool:
 def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
     """Turn an env name or import path into a callable that builds the PettingZoo env.
 
-    :param env: an mpe2 module name (``"simple_spread_v3"``), a built-in name (``"two_step_v0"``),
+    :param env: an mpe2 module name (``"simple_spread_v3"``; a name of the other mpe2 line, such as
+        ``"simple_spread_v4"`` on mpe2 1.1, builds the installed version, see
+        :mod:`~sb3_qmix.envs.mpe2_versions`), a built-in name (``"two_step_v0"``),
         a ``"package.module:factory"`` path, a gymnasium multi-agent env as ``"module:gym_id"``
         (EPyMARL's convention, e.g. ``"rware:rware-tiny-2ag-v2"``; see :mod:`sb3_qmix.envs.gymma`),
         or a callable.
@@ -77,17 +71,17 @@ def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
         return _import_factory(env)  # raises, naming the missing factory
     if env in BUILTIN_ENVS:
         return _import_factory(BUILTIN_ENVS[env])
-    names = _mpe2_names()
-    if env not in names:
+    installed = resolve_mpe2_name(env)
+    if installed is None:
         factory = gymma_factory(env)  # an already registered gymnasium id
         if factory is not None:
             return factory
         raise ValueError(
-            f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + names}. "
+            f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + mpe2_names()}. "
             "Fix: use one of them, a 'package.module:factory' path, 'module:gym_id' for a gymnasium "
             "multi-agent env (e.g. 'rware:rware-tiny-2ag-v2'), or pass a callable returning a ParallelEnv."
         )
-    module = importlib.import_module(f"mpe2.{env}")
+    module = importlib.import_module(f"mpe2.{installed}")
     return module.parallel_env
 
 
@@ -134,15 +128,15 @@ def make_ma_vec_env(
     :param vec_env_kwargs: keyword arguments for the VecEnv class.
     :param vectorized: use the batched numpy :class:`~sb3_qmix.envs.VecSimpleSpread` (same spaces,
         physics and rewards as mpe2, all envs stepped at once) instead of one PettingZoo env per slot.
-        Only for ``"simple_spread_v3"``.
+        Only for simple_spread (``"simple_spread_v3"`` or ``"simple_spread_v4"``).
     :return: the VecEnv.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
     if vectorized:
-        if env != "simple_spread_v3":
+        if not is_simple_spread(env):
             raise ValueError(
-                f"vectorized=True is only available for 'simple_spread_v3', got {env!r}. "
+                f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))}, got {env!r}. "
                 "Fix: drop vectorized=True to step the PettingZoo env itself."
             )
         kwargs = dict(env_kwargs or {})

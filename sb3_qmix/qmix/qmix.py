@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import io
-import math
 import pathlib
 import warnings
 from collections.abc import Callable

@@ -101,7 +101,9 @@ def test_finetune_saves_an_adapter_that_changes_the_planner(astar_dataset: Path,
     assert np.isfinite(result.train_loss) and result.eval_loss is not None and result.eval_accuracy is not None
     assert (out / "adapter_config.json").exists() and (out / "adapter_model.safetensors").exists()
     config = json.loads((out / PLANNER_CONFIG_FILE).read_text())
-    assert config["base_model"] == "<object>" and config["prompt"]["scale"] == 10.0
+    assert config["base_model"] == "<object>" and config["prompt"]["scale"] == 100.0
+    assert config["mode"] == "actions" and config["prompt_format"] == "pp1"
+    assert config["chat_template"] == {"before": "<bos><start_of_turn>user\n", "after": "<end_of_turn>\n<start_of_turn>model\n"}
     assert not (out / "trainer").exists()  # no Trainer checkpoints left behind
 
     records = read_dataset(astar_dataset)[:4]

@@ -72,9 +72,9 @@ def test_prompt_generalises_to_n_agents(planner: LLMPlanner, n_agents: int) -> N
         pairs = [tok for tok in line.replace(";", " ").split() if "," in tok]
         assert len(pairs) == 2 + n_agents + (n_agents - 1)
         x, y = (int(v) for v in pairs[0].split(","))
-        assert (x, y) == tuple(np.rint(view.agent_pos[0, i] * 10).astype(int))
+        assert (x, y) == tuple(np.rint(view.agent_pos[0, i] * planner.prompt.scale).astype(int))
         rel = np.array([int(v) for v in pairs[2].split(",")])
-        assert np.abs(rel - (view.landmark_pos[0, 0] - view.agent_pos[0, i]) * 10).max() <= 0.5 + 1e-6
+        assert np.abs(rel - (view.landmark_pos[0, 0] - view.agent_pos[0, i]) * planner.prompt.scale).max() <= 0.5 + 1e-6
     # the whole prompt fits the model's attention window and scores for every agent
     logits = planner.action_logits({k: v for k, v in obs.items()})
     assert logits.shape == (1, n_agents, 5) and np.isfinite(logits).all()
@@ -218,11 +218,27 @@ def test_head_logits_only_scores_requested_rows(planner: LLMPlanner) -> None:
 # -- options and errors ----------------------------------------------------------------------
 
 
-def test_prompt_longer_than_sliding_window_is_refused() -> None:
-    model, tokenizer = tiny_random_llm(sliding_window=64)
-    planner = LLMPlanner(model, tokenizer)
-    with pytest.raises(ValueError, match="sliding attention window"):
-        planner.predict(rollout_obs(n_envs=1))
+@pytest.mark.parametrize("window", [64, 200])
+def test_prompt_longer_than_sliding_window_scores_as_alone(window: int) -> None:
+    """Prompts longer than Gemma's sliding window: the tree batch masks the sliding layers as the model does.
+
+    Window 64 is shorter than the instructions (no prefix cache), 200 longer (cached prefix).
+    """
+    model, tokenizer = tiny_random_llm(sliding_window=window, num_layers=2)
+    planner = LLMPlanner(model, tokenizer, dtype="float32")
+    obs = rollout_obs(n_agents=5, n_envs=2)
+    prompts = planner.prompts_for(obs["obs"])
+    prefix, state = planner.prompt_ids(prompts[0])
+    assert len(prefix) + len(state) > window  # longer than the window: refused before
+    logits = planner.action_logits(obs)
+    tokens = planner.action_token_ids(5, 5)
+    for e, prompt in enumerate(prompts):
+        prefix, state = planner.prompt_ids(prompt)
+        for i, cue in enumerate(planner.cue_ids(5)):
+            ids = torch.tensor([prefix + state + cue])
+            with torch.no_grad():
+                alone = model(input_ids=ids).logits[0, -1, tokens].float().numpy()
+            np.testing.assert_allclose(logits[e, i], alone, atol=2e-4)
 
 
 def test_ready_model_needs_tokenizer(tiny: tuple) -> None:

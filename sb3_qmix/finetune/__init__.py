@@ -5,7 +5,7 @@
 
 from typing import Any
 
-from sb3_qmix.finetune.dataset import collect_expert_dataset, make_record, read_dataset
+from sb3_qmix.finetune.dataset import collect_expert_dataset, make_allocation_record, make_record, read_dataset
 
 _LAZY = {"finetune_planner": "sb3_qmix.finetune.lora", "FinetuneResult": "sb3_qmix.finetune.lora"}
 
@@ -18,4 +18,11 @@ def __getattr__(name: str) -> Any:
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
-__all__ = ["FinetuneResult", "collect_expert_dataset", "finetune_planner", "make_record", "read_dataset"]
+__all__ = [
+    "FinetuneResult",
+    "collect_expert_dataset",
+    "finetune_planner",
+    "make_allocation_record",
+    "make_record",
+    "read_dataset",
+]

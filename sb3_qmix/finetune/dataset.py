@@ -9,6 +9,14 @@ Each line is one environment step::
 ``prompt`` and ``answer`` are exactly what :class:`~sb3_qmix.planners.LLMPlanner` asks and
 parses (the paper's dataset ``{(F(o_t), a_t)}``, with ``F`` the prompt function); ``obs`` is
 kept so a dataset can be re-rendered with another prompt later.
+
+In allocation mode (``mode="allocate"``) a record holds the
+:class:`~sb3_qmix.planners.allocation.AllocationPrompt` and the optimal (Hungarian) allocation
+of the state instead of the expert's moves::
+
+    {"prompt": "...", "answer": "agent 1: 3\nagent 2: 1\nagent 3: 2", "allocation": [2, 0, 1],
+     "obs": [[...], ...], "n_agents": 3, "n_landmarks": 3, "task": "simple_spread",
+     "mode": "allocate", "format": "ap1"}
 """
 
 from __future__ import annotations
@@ -23,9 +31,13 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
+from sb3_qmix.planners.allocation import AllocationPrompt
 from sb3_qmix.planners.base import BasePlanner
+from sb3_qmix.planners.greedy import hungarian_assignment
 from sb3_qmix.planners.prompts import PlanningPrompt
 from sb3_qmix.planners.tasks import TaskAdapter, get_task
+
+MODES = ("actions", "allocate")
 
 
 def _as_vec_env(env: Any, n_envs: int, seed: int, env_kwargs: dict[str, Any] | None) -> VecEnv:
@@ -76,6 +88,30 @@ def make_record(
         "n_landmarks": int(view.landmark_pos.shape[1]),
         "n_actions": n_actions,
         "task": task.name,
+        "mode": "actions",
+        "format": prompt.version,
+    }
+
+
+def make_allocation_record(prompt: AllocationPrompt, task: TaskAdapter, obs: np.ndarray) -> dict[str, Any]:
+    """One allocation-mode record: the allocation prompt and the optimal (Hungarian) allocation.
+
+    :param prompt: the allocation prompt format
+    :param task: the task adapter that reads the observation
+    :param obs: per-agent observations, shape (n_agents, obs_dim)
+    :return: the record (JSON-serialisable)
+    """
+    view = task.parse(np.asarray(obs)[None])
+    allocation = hungarian_assignment(view.agent_pos, view.landmark_pos)[0]
+    return {
+        "prompt": prompt.render(view, 0).text,
+        "answer": prompt.format_answer(allocation),
+        "allocation": allocation.tolist(),
+        "obs": np.round(np.asarray(obs, dtype=np.float64), 6).tolist(),
+        "n_agents": int(view.n_agents),
+        "n_landmarks": int(view.landmark_pos.shape[1]),
+        "task": task.name,
+        "mode": "allocate",
         "format": prompt.version,
     }
 
@@ -87,7 +123,8 @@ def collect_expert_dataset(
     path: str | os.PathLike = "expert_dataset.jsonl",
     seed: int = 0,
     *,
-    prompt: PlanningPrompt | None = None,
+    mode: str = "actions",
+    prompt: PlanningPrompt | AllocationPrompt | None = None,
     explore: float = 0.1,
     n_envs: int = 1,
     env_kwargs: dict[str, Any] | None = None,
@@ -102,8 +139,12 @@ def collect_expert_dataset(
     :param n_samples: number of records (environment steps) to write
     :param path: the JSONL file to write (replaced)
     :param seed: seeds the environments and the exploration
-    :param prompt: the prompt format; the planner's own (``planner.prompt``) or the default
-        :class:`~sb3_qmix.planners.PlanningPrompt` when None
+    :param mode: ``"actions"``: records of the expert's joint action under
+        :class:`~sb3_qmix.planners.PlanningPrompt`; ``"allocate"``: records of the optimal
+        (Hungarian) allocation of each state under
+        :class:`~sb3_qmix.planners.allocation.AllocationPrompt` (the expert only drives the env)
+    :param prompt: the prompt format; the planner's own (``planner.prompt``, if of this mode)
+        or the mode's default prompt when None
     :param explore: probability that an agent executes a random available action instead of
         the expert's, while the record keeps the expert's label; a learner asks the expert in
         states the expert itself would not visit, so the dataset should cover some of them
@@ -125,8 +166,14 @@ def collect_expert_dataset(
         task = get_task(vec)
     except ValueError:
         task = planner.task if planner is not None else get_task("simple_spread")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     planner = planner if planner is not None else AStarPlanner(task=task)
-    prompt = prompt or getattr(planner, "prompt", None) or PlanningPrompt()
+    if prompt is None:
+        own = getattr(planner, "prompt", None)
+        prompt = own if getattr(own, "mode", None) == mode else (PlanningPrompt() if mode == "actions" else AllocationPrompt())
+    if getattr(prompt, "mode", "actions") != mode:
+        raise ValueError(f"prompt {type(prompt).__name__} is for mode={prompt.mode!r}, not mode={mode!r}")
     rng = np.random.default_rng(seed)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -136,7 +183,10 @@ def collect_expert_dataset(
         while written < n_samples:
             actions, _ = planner.predict(obs, deterministic=True)
             for e in range(min(vec.num_envs, n_samples - written)):
-                record = make_record(prompt, task, obs["obs"][e], obs["action_mask"][e], actions[e])
+                if mode == "allocate":
+                    record = make_allocation_record(prompt, task, obs["obs"][e])  # type: ignore[arg-type]
+                else:
+                    record = make_record(prompt, task, obs["obs"][e], obs["action_mask"][e], actions[e])  # type: ignore[arg-type]
                 out.write(json.dumps(record) + "\n")
                 written += 1
                 bar.update()

@@ -20,12 +20,11 @@ from typing import Any
 import numpy as np
 
 from sb3_qmix.finetune.dataset import read_dataset
-from sb3_qmix.planners.llm import (
-    DEFAULT_MODEL,
-    PLANNER_CONFIG_FILE,
-    LLMPlanner,
+from sb3_qmix.planners.allocation import AllocationPrompt, decode_allocation
+from sb3_qmix.planners.llm import MODES, LLMPlanner, default_prompt
+from sb3_qmix.planners.llm_loading import DEFAULT_MODEL, PLANNER_CONFIG_FILE, _require
+from sb3_qmix.planners.llm_scoring import (
     TreeBatch,
-    _require,
     answer_hidden_states,
     build_tree_batch,
     head_logits,
@@ -61,7 +60,25 @@ class FinetuneResult:
     eval_accuracy: float | None
 
 
-def record_prompt(prompt: PlanningPrompt, record: dict[str, Any]) -> Prompt:
+def record_mode(record: dict[str, Any]) -> str:
+    """:return: the planner mode a record was written for (records without one are action records)"""
+    return str(record.get("mode", "actions"))
+
+
+def record_labels(record: dict[str, Any]) -> tuple[list[int], int, np.ndarray | None]:
+    """What a record teaches: each agent's answer label, the number of labels, and the label mask.
+
+    :param record: a record from :func:`~sb3_qmix.finetune.collect_expert_dataset`
+    :return: ``(labels, n_labels, mask)``: the actions (or, in allocation mode, landmarks) of
+        the agents, how many actions (landmarks) there are, and the action mask (None: all allowed)
+    """
+    if record_mode(record) == "allocate":
+        return list(record["allocation"]), int(record["n_landmarks"]), None
+    mask = np.asarray(record["action_mask"]) if "action_mask" in record else None
+    return list(record["actions"]), int(record.get("n_actions", 5)), mask
+
+
+def record_prompt(prompt: PlanningPrompt | AllocationPrompt, record: dict[str, Any]) -> Prompt:
     """Split a record's prompt text into the planner's instructions and state.
 
     :param prompt: the prompt format the planner uses
@@ -71,12 +88,12 @@ def record_prompt(prompt: PlanningPrompt, record: dict[str, Any]) -> Prompt:
     """
     n_agents = int(record["n_agents"])
     instructions = prompt.instructions(
-        n_agents, int(record.get("n_landmarks", n_agents)), int(record.get("n_actions", len(prompt.meanings(5))))
+        n_agents, int(record.get("n_landmarks", n_agents)), int(record.get("n_actions", 5))
     )
     if not record["prompt"].startswith(instructions):
         raise ValueError(
             "A record's prompt does not start with this PlanningPrompt's instructions, so it was written with a "
-            f"different prompt format (record format {record.get('format')!r}, planner {prompt.version!r}). Fix: "
+            f"different prompt format or mode (record format {record.get('format')!r}, planner {prompt.version!r}). Fix: "
             "fine-tune with the prompt= the dataset was collected with, or collect the dataset again."
         )
     return Prompt(instructions, record["prompt"][len(instructions) :])
@@ -88,11 +105,13 @@ class _Examples:
     def __init__(self, planner: LLMPlanner, records: list[dict[str, Any]]) -> None:
         self.items = []
         for i, record in enumerate(records):
-            n_agents, n_actions = int(record["n_agents"]), int(record.get("n_actions", 5))
-            mask = np.asarray(record["action_mask"]) if "action_mask" in record else None
-            actions = planner.prompt.parse_answer(record["answer"], n_agents, mask)
-            if "actions" in record and list(actions) != list(record["actions"]):
-                raise ValueError(f"record {i}: answer {record['answer']!r} does not parse to its actions {record['actions']}")
+            n_agents = int(record["n_agents"])
+            labels, n_actions, mask = record_labels(record)
+            # an allocation answer is checked against the number of landmarks, an action answer against the mask
+            check = n_actions if planner.mode == "allocate" else mask
+            actions = planner.prompt.parse_answer(record["answer"], n_agents, check)
+            if list(actions) != labels:
+                raise ValueError(f"record {i}: answer {record['answer']!r} does not parse to its labels {labels}")
             prefix, state = planner.prompt_ids(record_prompt(planner.prompt, record))
             tokens = planner.action_token_ids(n_agents, n_actions).cpu().numpy()
             self.items.append(
@@ -192,7 +211,7 @@ def _answer_loss(model: Any, inputs: dict[str, Any], loss_on: str = "actions") -
 
 
 def _accuracy(planner: LLMPlanner, records: list[dict[str, Any]], batch_size: int) -> float | None:
-    """Fraction of agent actions where the planner's constrained choice equals the expert's."""
+    """Fraction of agent answers (actions or landmarks) where the planner's constrained choice equals the label."""
     if not records:
         return None
     hits = total = 0
@@ -202,11 +221,14 @@ def _accuracy(planner: LLMPlanner, records: list[dict[str, Any]], batch_size: in
         for record in chunk:
             groups.setdefault(int(record["n_agents"]), []).append(record)
         for n_agents, group in groups.items():
-            n_actions = int(group[0].get("n_actions", 5))
+            n_actions = record_labels(group[0])[1]
             logits = planner.score_prompts([record_prompt(planner.prompt, r) for r in group], n_agents, n_actions)
-            masks = np.array([r.get("action_mask", np.ones((n_agents, n_actions))) for r in group], dtype=bool)
-            chosen = np.where(masks, logits.cpu().numpy(), -np.inf).argmax(-1)
-            hits += int((chosen == np.array([r["actions"] for r in group])).sum())
+            if planner.mode == "allocate":  # the planner's own decoding, under the distinct-landmark constraint
+                chosen = decode_allocation(logits.cpu().numpy(), planner.decoding)
+            else:
+                masks = np.array([r.get("action_mask", np.ones((n_agents, n_actions))) for r in group], dtype=bool)
+                chosen = np.where(masks, logits.cpu().numpy(), -np.inf).argmax(-1)
+            hits += int((chosen == np.array([record_labels(r)[0] for r in group])).sum())
             total += chosen.size
     return hits / max(total, 1)
 
@@ -227,7 +249,8 @@ def finetune_planner(
     batch_size: int = 4,
     eval_fraction: float = 0.1,
     seed: int = 0,
-    prompt: PlanningPrompt | None = None,
+    mode: str | None = None,
+    prompt: PlanningPrompt | AllocationPrompt | None = None,
     chat_template: Any = None,
     device: str | None = None,
     dtype: Any = "float32",
@@ -259,7 +282,10 @@ def finetune_planner(
     :param eval_fraction: fraction of records held out for evaluation (loss and accuracy);
         ignored when ``eval_dataset`` is given
     :param seed: seeds the split, LoRA initialisation and data order
-    :param prompt: the prompt format the records were written with (default PlanningPrompt)
+    :param mode: ``"actions"`` or ``"allocate"``; the records' own mode when None (every record
+        must have the planner's mode). Recorded with the adapter, which then loads only in it
+    :param prompt: the prompt format the records were written with (the mode's default prompt
+        when None); its version is recorded, and loading under another version is refused
     :param chat_template: conversation template, as for :class:`~sb3_qmix.planners.LLMPlanner`
     :param device: training device (CUDA when available when None)
     :param dtype: dtype of the base weights while training (float32 is the safe choice on CPU)
@@ -300,10 +326,21 @@ def finetune_planner(
         train_records = [records[i] for i in order[n_eval:]]
     if loss_on not in ("actions", "vocab"):
         raise ValueError(f"loss_on must be 'actions' or 'vocab', got {loss_on!r}")
+    modes = {record_mode(r) for r in [*train_records, *eval_records]}
+    if mode is None:
+        mode = modes.pop() if len(modes) == 1 else "actions"
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if modes - {mode}:
+        raise ValueError(
+            f"the dataset holds records of mode {sorted(modes)}, but the fine-tune is for mode={mode!r}. Fix: collect "
+            f"the dataset with mode={mode!r} (sb3-qmix collect --mode {mode})."
+        )
+    prompt = prompt if prompt is not None else default_prompt(mode)
 
     torch.manual_seed(seed)
     planner = LLMPlanner(
-        base_model, tokenizer, prompt=prompt, chat_template=chat_template, device=device, dtype=dtype,
+        base_model, tokenizer, mode=mode, prompt=prompt, chat_template=chat_template, device=device, dtype=dtype,
         use_prefix_cache=False, progress=progress,
     )  # fmt: skip
     accuracy_before = _accuracy(planner, eval_records, batch_size)
@@ -376,8 +413,11 @@ def finetune_planner(
         json.dumps(
             {
                 "base_model": str(base_name),
-                "prompt": {"scale": planner.prompt.scale, "action_meanings": planner.prompt.action_meanings},
+                "mode": planner.mode,
+                "prompt_class": type(planner.prompt).__name__,
+                "prompt": planner.prompt.config(),
                 "prompt_format": planner.prompt.version,
+                "chat_template": planner.conversation._asdict(),
                 "result": asdict(result),
             },
             indent=2,

@@ -245,6 +245,32 @@ class AStarPlanner(BasePlanner):
     def _plan(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
         view = self.task.parse(obs)
         goals = assigned_goals(view) if self.coordinated else nearest_landmarks(view)  # (E, N, 2)
+        return self._act(view, goals, action_mask)
+
+    def plan_assigned(self, obs: np.ndarray, action_mask: np.ndarray, assignment: np.ndarray) -> np.ndarray:
+        """Execute a given allocation: plan every agent to its assigned landmark (no Hungarian).
+
+        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)
+        :param action_mask: available actions, shape (n_envs, n_agents, n_actions)
+        :param assignment: landmark index of each agent, shape (n_envs, n_agents); -1 keeps an
+            agent where it is
+        :return: actions, shape (n_envs, n_agents), int64, available under the mask
+        :raises ValueError: if the assignment's shape or landmark indices do not fit the worlds
+        """
+        view = self.task.parse(obs)
+        assignment = np.asarray(assignment, dtype=np.int64)
+        n_landmarks = view.landmark_pos.shape[1]
+        if assignment.shape != view.agent_pos.shape[:2]:
+            expected = view.agent_pos.shape[:2]
+            raise ValueError(f"assignment has shape {assignment.shape}, expected (n_envs, n_agents) = {expected}")
+        if ((assignment < -1) | (assignment >= n_landmarks)).any():
+            raise ValueError(f"assignment names landmarks outside 0..{n_landmarks - 1}: {assignment.tolist()}")
+        goals = np.take_along_axis(view.landmark_pos, np.maximum(assignment, 0)[..., None], axis=1)
+        goals = np.where(assignment[..., None] >= 0, goals, view.agent_pos)
+        return self._act(view, goals, np.asarray(action_mask))
+
+    def _act(self, view: WorldView, goals: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
+        """Plan paths to ``goals`` (n_envs, n_agents, 2) and turn them into momentum-aware actions."""
         n_envs, n_agents, _ = goals.shape
         H = self.control_horizon
         ticks = np.arange(1, H + 1) * self.ticks_per_step  # plan ticks at env steps 1..H, (H,)

@@ -9,7 +9,9 @@ out: each agent's velocity (an action first moves an agent one step later) and t
 and other agents relative to it.
 
 Kept compact on purpose: Gemma's tokenizer spends one token per digit, and a local model's
-latency grows with every token, so coordinates are integers in tenths of a unit by default.
+latency grows with every token, so coordinates are integers (hundredths of a unit by default).
+The allocation mode's prompt, :class:`~sb3_qmix.planners.allocation.AllocationPrompt`, is a
+sibling with the same interface.
 
 Override by subclassing (e.g. ``describe`` for another observation layout) and passing an
 instance as ``prompt=`` to the planners and to :func:`sb3_qmix.finetune.collect_expert_dataset`.
@@ -181,20 +183,27 @@ class PlanningPrompt:
     scored for each agent right after the cue ``agent i: `` (:meth:`cue`), so the answer needs
     no free-form generation; a server's free text is parsed with :meth:`parse_answer`.
 
-    :param scale: coordinates and velocities are written as ``round(value * scale)``; 10
-        (tenths) keeps each number to one or two digits in simple_spread
+    :param scale: coordinates and velocities are written as ``round(value * scale)``; 100
+        (hundredths, the default) keeps the rounding below what changes A*'s choice in most
+        states; 10 (tenths) gives shorter prompts that lose more of the state
     :param action_meanings: description of each action; derived from the task's
         ``action_dirs`` when None
     """
 
     #: changes whenever the text format changes, so stored datasets can be checked against it
     version = "pp1"
+    #: the planner mode this prompt serves
+    mode = "actions"
 
-    def __init__(self, scale: float = 10.0, action_meanings: Sequence[str] | None = None) -> None:
+    def __init__(self, scale: float = 100.0, action_meanings: Sequence[str] | None = None) -> None:
         if scale <= 0:
             raise ValueError(f"scale must be positive, got {scale}")
         self.scale = float(scale)
         self.action_meanings = list(action_meanings) if action_meanings is not None else None
+
+    def config(self) -> dict[str, Any]:
+        """:return: the constructor arguments, as recorded with an adapter"""
+        return {"scale": self.scale, "action_meanings": self.action_meanings}
 
     # -- prompt -----------------------------------------------------------------------------
 
@@ -217,7 +226,7 @@ class PlanningPrompt:
         :return: the text, ending with a newline
         """
         actions = ", ".join(f"{a} {m}" for a, m in enumerate(self.meanings(n_actions)))
-        unit = "tenths of a unit" if self.scale == 10 else f"units of 1/{self.scale:g}"
+        unit = {10.0: "tenths of a unit", 100.0: "hundredths of a unit"}.get(self.scale, f"units of 1/{self.scale:g}")
         return (
             f"You control {n_agents} agents in a 2D world with {n_landmarks} landmarks. The team is rewarded "
             "when every landmark has an agent close to it and penalised when agents collide. "

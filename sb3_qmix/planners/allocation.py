@@ -1,0 +1,296 @@
+"""Task allocation: which agent serves which target, asked of a language model, executed by A*.
+
+In allocation mode a planner asks the model one question per world, "which landmark does each
+agent take?", with the facts needed to answer it: every agent's distance to every landmark
+(:class:`AllocationPrompt`). Nothing in the prompt is the answer (no assignment, no planner
+output). The answer is one landmark label per agent; :func:`decode_allocation` turns the
+model's scores into a valid allocation (distinct landmarks while there are enough), and
+:class:`AllocationExecutor` hands it to :class:`~sb3_qmix.planners.AStarPlanner`, which plans
+the paths to those goals. An allocation is reused for ``allocate_every`` planner calls on the
+same world, then asked again.
+
+Nothing here imports transformers.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+from sb3_qmix.planners.prompts import AnswerParseError, Prompt
+from sb3_qmix.planners.tasks import WorldView
+
+_LINE = re.compile(r"agent\s*(\d+)\s*[:=]\s*(?:landmark\s*)?(-?\d+)", re.IGNORECASE)
+_FENCE = re.compile(r"^```[a-zA-Z]*\s*|\s*```$")
+
+
+def check_allocation(allocation: Sequence[int] | np.ndarray, n_landmarks: int, text: str = "") -> np.ndarray:
+    """Raise unless every agent has an existing landmark, distinct while there are enough.
+
+    :param allocation: landmark index (0-based) of each agent, shape (n_agents,)
+    :param n_landmarks: number of landmarks
+    :param text: the answer it came from, quoted in the error
+    :return: the allocation as int64
+    :raises AnswerParseError: naming a missing landmark or one given to two agents
+    """
+    result = np.asarray(allocation, dtype=np.int64).reshape(-1)
+    where = f" in answer {text!r}" if text else ""
+    for i, target in enumerate(result):
+        if not 0 <= target < n_landmarks:
+            raise AnswerParseError(
+                f"agent {i + 1} is given landmark {target + 1}, which does not exist (1..{n_landmarks}){where}"
+            )
+    if len(result) <= n_landmarks and len(set(result.tolist())) != len(result):
+        values, counts = np.unique(result, return_counts=True)
+        raise AnswerParseError(
+            f"landmark {values[counts > 1][0] + 1} is given to two agents, but every agent must get its own{where}"
+        )
+    return result
+
+
+def decode_allocation(scores: np.ndarray, decoding: str = "sequential") -> np.ndarray:
+    """The allocation a model's per-agent landmark scores stand for, always valid.
+
+    :param scores: each agent's score (logit or log-probability) of each landmark, shape
+        (n_envs, n_agents, n_landmarks)
+    :param decoding: ``"sequential"``: agent 1 takes its best landmark, agent 2 its best of the
+        remaining ones, and so on (constrained greedy decoding in answer order); ``"joint"``:
+        the allocation with the highest summed log-probability (the assignment problem on the
+        model's scores, so no N! enumeration). Once every landmark is taken (more agents than
+        landmarks), the remaining agents choose freely
+    :return: landmark index of each agent, shape (n_envs, n_agents), int64
+    """
+    scores = np.asarray(scores, dtype=np.float64)
+    n_envs, n_agents, n_landmarks = scores.shape
+    out = np.empty((n_envs, n_agents), dtype=np.int64)
+    if decoding == "sequential":
+        for e in range(n_envs):
+            free = np.ones(n_landmarks, dtype=bool)
+            for i in range(n_agents):
+                row = np.where(free, scores[e, i], -np.inf) if free.any() else scores[e, i]
+                out[e, i] = int(np.argmax(row))
+                free[out[e, i]] = False
+    elif decoding == "joint":
+        logp = scores - np.logaddexp.reduce(scores, axis=-1, keepdims=True)
+        for e in range(n_envs):
+            out[e] = logp[e].argmax(-1)
+            rows, cols = linear_sum_assignment(-logp[e])
+            out[e, rows] = cols
+    else:
+        raise ValueError(f"decoding must be 'sequential' or 'joint', got {decoding!r}")
+    return out
+
+
+class AllocationPrompt:
+    """The allocation question for a point-mass world (simple_spread) and its answer format.
+
+    Prompt (N agents; distances as integers in units of ``1 / scale``, one row per agent, the
+    landmarks in a fixed order)::
+
+        Give each of the 3 agents its own landmark (1-3) so that the summed distance is
+        smallest. Row i lists agent i's distance to landmarks 1-3 in hundredths. Answer one
+        line per agent, 'agent i: landmark'.
+        1: 53 120 88
+        2: 141 37 95
+        3: 60 72 18
+
+    Answer: ``agent 1: 1`` ... (:meth:`format_answer`); a local model is scored for each
+    agent right after the cue ``agent i: `` (:meth:`cue`), over the landmark labels
+    (:meth:`labels`); a server's text is parsed with :meth:`parse_answer`.
+
+    :param scale: distances are written as ``round(distance * scale)``; 100 (hundredths) keeps
+        each number to at most three digits in simple_spread
+    """
+
+    #: changes whenever the text format changes, so adapters and datasets can be checked against it
+    version = "ap1"
+    #: the planner mode this prompt serves
+    mode = "allocate"
+
+    def __init__(self, scale: float = 100.0) -> None:
+        if scale <= 0:
+            raise ValueError(f"scale must be positive, got {scale}")
+        self.scale = float(scale)
+
+    def config(self) -> dict[str, float]:
+        """:return: the constructor arguments, as recorded with an adapter"""
+        return {"scale": self.scale}
+
+    # -- prompt -----------------------------------------------------------------------------
+
+    def instructions(self, n_agents: int, n_landmarks: int, n_actions: int | None = None) -> str:
+        """The fixed part of the prompt.
+
+        :param n_agents: number of agents
+        :param n_landmarks: number of landmarks
+        :param n_actions: unused (the answer is a landmark, not a move); for a common signature
+        :return: the text, ending with a newline
+        """
+        unit = "hundredths" if self.scale == 100 else ("tenths" if self.scale == 10 else f"units of 1/{self.scale:g}")
+        own = "its own landmark" if n_landmarks >= n_agents else "a landmark"
+        return (
+            f"Give each of the {n_agents} agents {own} (1-{n_landmarks}) so that the summed distance is smallest. "
+            f"Row i lists agent i's distance to landmarks 1-{n_landmarks} in {unit}. "
+            "Answer one line per agent, 'agent i: landmark'.\n"
+        )
+
+    def costs(self, view: WorldView, env: int) -> np.ndarray:
+        """The numbers the prompt states: each agent's distance to each landmark, rounded.
+
+        :param view: the world view of a batch
+        :param env: which environment
+        :return: integers, shape (n_agents, n_landmarks)
+        """
+        dist = np.linalg.norm(view.agent_pos[env][:, None] - view.landmark_pos[env][None], axis=-1)
+        return np.rint(dist * self.scale).astype(np.int64)
+
+    def describe(self, view: WorldView, env: int) -> str:
+        """The per-step part: one row of distances per agent.
+
+        :param view: the world view of a batch
+        :param env: which environment
+        :return: the text, without a trailing newline
+        """
+        return "\n".join(f"{i + 1}: " + " ".join(str(c) for c in row) for i, row in enumerate(self.costs(view, env)))
+
+    def render(self, view: WorldView, env: int, n_actions: int | None = None) -> Prompt:
+        """The prompt for one environment of a batch.
+
+        :param view: the world view of the batch
+        :param env: which environment
+        :param n_actions: unused
+        :return: the prompt, split into instructions and state
+        """
+        return Prompt(self.instructions(view.n_agents, view.landmark_pos.shape[1]), self.describe(view, env))
+
+    # -- answer -----------------------------------------------------------------------------
+
+    def cue(self, agent: int) -> str:
+        """:return: text before agent ``agent``'s landmark in the answer (0-based index)"""
+        return f"agent {agent + 1}: "
+
+    def labels(self, n_landmarks: int) -> list[str]:
+        """:return: the text of each landmark in an answer (1-based numbers)"""
+        return [str(k + 1) for k in range(n_landmarks)]
+
+    def format_answer(self, allocation: Sequence[int] | np.ndarray) -> str:
+        """The answer text of an allocation.
+
+        :param allocation: landmark index (0-based) of each agent
+        :return: e.g. ``"agent 1: 3\\nagent 2: 1\\nagent 3: 2"``
+        """
+        return "\n".join(self.cue(i) + str(int(k) + 1) for i, k in enumerate(np.asarray(allocation).reshape(-1)))
+
+    def parse_answer(self, text: str, n_agents: int, n_landmarks: int) -> np.ndarray:
+        """Parse an allocation strictly; nothing of it is ever executed.
+
+        Accepted: one ``agent i: k`` line per agent (``agent i: landmark k`` too), or a JSON list
+        of ``n_agents`` landmark numbers or ``{"landmarks": [...]}``, optionally in a code fence.
+
+        :param text: the model's answer
+        :param n_agents: number of agents
+        :param n_landmarks: number of landmarks
+        :return: landmark index (0-based) of each agent, shape (n_agents,)
+        :raises AnswerParseError: for a malformed answer, a landmark that does not exist, or
+            one landmark given to two agents while there are enough landmarks
+        """
+        import json
+
+        body = _FENCE.sub("", text.strip()).strip()
+        if body[:1] in "[{":
+            try:
+                value = json.loads(body)
+            except json.JSONDecodeError as err:
+                raise AnswerParseError(f"answer looks like JSON but is not ({err.msg}): {text!r}") from None
+            if isinstance(value, dict):
+                value = value.get("landmarks")
+            if not (isinstance(value, list) and all(isinstance(a, int) and not isinstance(a, bool) for a in value)):
+                raise AnswerParseError(f"JSON answer must be a list of landmark numbers or {{'landmarks': [...]}}: {text!r}")
+            numbers = value
+        else:
+            found: dict[int, int] = {}
+            for line in filter(None, (ln.strip() for ln in body.splitlines())):
+                match = _LINE.fullmatch(line)
+                if match is None:
+                    raise AnswerParseError(f"answer line {line!r} is not of the form 'agent i: landmark' (answer {text!r})")
+                agent = int(match.group(1))
+                if agent in found:
+                    raise AnswerParseError(f"agent {agent} appears twice in the answer {text!r}")
+                found[agent] = int(match.group(2))
+            if sorted(found) != list(range(1, n_agents + 1)):
+                raise AnswerParseError(f"answer must give agents 1..{n_agents} exactly once, got {sorted(found)} in {text!r}")
+            numbers = [found[i + 1] for i in range(n_agents)]
+        if len(numbers) != n_agents:
+            raise AnswerParseError(f"answer has {len(numbers)} landmarks for {n_agents} agents: {text!r}")
+        return check_allocation(np.asarray(numbers, dtype=np.int64) - 1, n_landmarks, text)
+
+
+class AllocationExecutor:
+    """Keeps each world's allocation for ``allocate_every`` calls and lets A* execute it.
+
+    Worlds are recognised by their landmark positions (static within a simple_spread episode),
+    so the memory works whichever subset of environments a caller passes, and a new episode
+    is always asked anew.
+
+    :param task: the task adapter (for the executor)
+    :param allocate_every: planner calls an allocation is used for before the model is asked
+        again (1: every call asks)
+    :param executor: the path planner; :class:`~sb3_qmix.planners.AStarPlanner` when None
+    :param max_worlds: worlds remembered at most (least recently used forgotten first)
+    """
+
+    def __init__(self, task: object, allocate_every: int = 1, executor: object | None = None, max_worlds: int = 4096) -> None:
+        from sb3_qmix.planners.astar import AStarPlanner
+
+        if allocate_every < 1:
+            raise ValueError(f"allocate_every must be >= 1, got {allocate_every}")
+        self.allocate_every = int(allocate_every)
+        self.executor = executor if executor is not None else AStarPlanner(task=task)  # type: ignore[arg-type]
+        self.max_worlds = int(max_worlds)
+        self._memory: OrderedDict[bytes, tuple[np.ndarray, int]] = OrderedDict()
+        #: the allocation each environment of the last call executed, shape (n_envs, n_agents)
+        self.last_allocation: np.ndarray | None = None
+
+    def reset(self) -> None:
+        """Forget every remembered allocation."""
+        self._memory.clear()
+
+    @staticmethod
+    def _key(landmarks: np.ndarray) -> bytes:
+        return np.round(np.asarray(landmarks, dtype=np.float64), 4).tobytes()
+
+    def plan(
+        self, obs: np.ndarray, action_mask: np.ndarray, allocate: Callable[[np.ndarray], np.ndarray]
+    ) -> np.ndarray:
+        """Joint actions that carry out each world's allocation.
+
+        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)
+        :param action_mask: available actions, shape (n_envs, n_agents, n_actions)
+        :param allocate: asks the model for the allocations of the given environments (indices)
+            and returns them, shape (len(envs), n_agents); may raise PlannerError
+        :return: actions, shape (n_envs, n_agents)
+        """
+        view = self.executor.task.parse(obs)  # type: ignore[attr-defined]
+        keys = [self._key(view.landmark_pos[e]) for e in range(view.n_envs)]
+        allocation = np.empty((view.n_envs, view.n_agents), dtype=np.int64)
+        ask = []
+        for e, key in enumerate(keys):
+            held = self._memory.get(key)
+            if held is None or held[1] >= self.allocate_every:
+                ask.append(e)
+            else:
+                allocation[e] = held[0]
+        if ask:
+            allocation[ask] = allocate(np.asarray(ask))
+        for e, key in enumerate(keys):
+            uses = 1 if e in ask else self._memory[key][1] + 1
+            self._memory[key] = (allocation[e].copy(), uses)
+            self._memory.move_to_end(key)
+        while len(self._memory) > self.max_worlds:
+            self._memory.popitem(last=False)
+        self.last_allocation = allocation
+        return self.executor.plan_assigned(obs, action_mask, allocation)  # type: ignore[attr-defined]

@@ -183,8 +183,141 @@ def team_returns(planner: Any, episodes: int, n_agents: int, seed: int, rng_seed
     }
 
 
+def allocation_records_obs(records: list[dict[str, Any]]) -> np.ndarray:
+    """:return: the records' observations, shape (n_records, n_agents, obs_dim)"""
+    return np.array([r["obs"] for r in records], dtype=np.float32)
+
+
+def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: int = 25) -> dict[str, Any]:
+    """Agreement of ``allocate(obs) -> (n, n_agents)`` with the records' optimal (Hungarian) allocations.
+
+    :return: per-agent agreement, per-state agreement (the whole allocation right) and the time taken
+    """
+    start, chosen_all = time.perf_counter(), []
+    for begin in range(0, len(records), batch):
+        chosen_all.append(np.asarray(allocate(allocation_records_obs(records[begin : begin + batch]))))
+    chosen = np.concatenate(chosen_all)
+    optimal = np.array([r["allocation"] for r in records])
+    return {
+        "agreement": float((chosen == optimal).mean()),
+        "state_agreement": float((chosen == optimal).all(axis=1).mean()),
+        "n_states": len(records),
+        "valid": float(np.mean([len(set(row)) == len(row) for row in chosen.tolist()])),
+        "seconds": round(time.perf_counter() - start, 1),
+    }
+
+
+def allocation_references(seed: int) -> dict[str, Any]:
+    """Non-LLM allocators on the same states: random, nearest landmark in agent order, Hungarian on the prompt's numbers."""
+    from scipy.optimize import linear_sum_assignment
+
+    from sb3_qmix.planners.allocation import AllocationPrompt, decode_allocation
+    from sb3_qmix.planners.tasks import get_task
+
+    task, prompt, rng = get_task("simple_spread"), AllocationPrompt(), np.random.default_rng(seed)
+
+    def costs(obs: np.ndarray) -> np.ndarray:
+        view = task.parse(obs)
+        return np.stack([prompt.costs(view, e) for e in range(view.n_envs)]).astype(np.float64)
+
+    def rounded_hungarian(obs: np.ndarray) -> np.ndarray:
+        return np.stack([linear_sum_assignment(c)[1] for c in costs(obs)])
+
+    return {
+        "random allocation": lambda obs: np.stack([rng.permutation(obs.shape[1]) for _ in range(len(obs))]),
+        "nearest free landmark, agents in order": lambda obs: decode_allocation(-costs(obs), "sequential"),
+        "Hungarian on the prompt's numbers (hundredths)": rounded_hungarian,
+    }
+
+
+def allocation_main(args: argparse.Namespace) -> None:
+    """Allocation mode: agreement with the optimal allocation against training samples, fine-tune time, team return."""
+    import torch
+
+    from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
+    from sb3_qmix.planners import AStarPlanner, LLMPlanner
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    command = "nice -n 10 python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
+    sweep = sorted(int(n) for n in args.sweep.split(","))
+    summary: dict[str, Any] = {
+        "command": command,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
+        "settings": vars(args),
+        "load_before": load_avg(),
+    }
+    print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
+    env_kwargs = {"N": args.n_agents}
+    train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep), path=out / "train.jsonl",
+                                        seed=args.seed, mode="allocate", explore=args.explore, env_kwargs=env_kwargs,
+                                        progress=False)  # fmt: skip
+    heldout_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_heldout, path=out / "heldout.jsonl",
+                                          seed=args.heldout_seed, mode="allocate", explore=args.explore,
+                                          env_kwargs=env_kwargs, progress=False)  # fmt: skip
+    train, heldout = read_dataset(train_path), read_dataset(heldout_path)
+    summary["agreement"] = {name: allocation_agreement(fn, heldout) for name, fn in allocation_references(args.seed).items()}
+
+    def report(name: str) -> None:
+        v = summary["agreement"][name]
+        print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f}", flush=True)
+
+    for name in list(summary["agreement"]):
+        report(name)
+    policies: dict[str, Any] = {"A*": AStarPlanner()}
+    base = LLMPlanner(mode="allocate", seed=args.seed, progress=False)
+    if not args.skip_base:
+        for decoding in ("sequential", "joint"):
+            base.decoding = decoding
+            name = f"base Gemma 3 270M, zero-shot ({decoding})"
+            summary["agreement"][name] = allocation_agreement(base.allocate, heldout)
+            report(name)
+        base.decoding = "sequential"
+        policies["base Gemma 3 270M + A*"] = base
+    summary["finetunes"] = []
+    for n in sweep:
+        adapter = out / f"lora-{n}"
+        load, start, cpu = load_avg(), time.perf_counter(), time.process_time()
+        result = finetune_planner(
+            train[:n], None, adapter, mode="allocate", lora_r=args.lora_r,
+            lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
+            learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
+            training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
+        )  # fmt: skip
+        row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4), "load_before": load,
+               "seconds": round(time.perf_counter() - start, 1), "cpu_seconds": round(time.process_time() - cpu, 1),
+               "adapter": str(adapter)}  # fmt: skip
+        tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
+        for decoding in ("sequential", "joint"):
+            tuned.decoding = decoding
+            name = f"fine-tuned on {n} ({decoding})"
+            summary["agreement"][name] = row[decoding] = allocation_agreement(tuned.allocate, heldout)
+            report(name)
+        summary["finetunes"].append(row)
+        print(f"fine-tuned on {n}: {result.steps} steps, {row['seconds']} s wall, {row['cpu_seconds']} s CPU, "
+              f"loss {result.train_loss:.3f}", flush=True)  # fmt: skip
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        tuned.decoding = "sequential"
+        policies["fine-tuned Gemma 3 270M + A*"] = tuned  # the largest sample count's adapter drives the env
+    summary["team_return"] = {}
+    for name, planner in policies.items():
+        summary["team_return"][name] = team_returns(planner, args.episodes, args.n_agents, args.episode_seed, args.seed)
+        value = summary["team_return"][name]
+        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
+    summary["load_after"] = load_avg()
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.results:
+        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.results).write_text(json.dumps(summary, indent=2))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--mode", default="actions", choices=["actions", "allocate"],
+                        help="actions: imitate A*'s moves; allocate: learn the optimal allocation, A* executes it")
+    parser.add_argument("--sweep", default="250,500,1000,2000",
+                        help="allocation mode: training sample counts, each fine-tuned from the base model")  # fmt: skip
     parser.add_argument("--n-samples", type=int, default=1800, help="A* training records (the target allows 2000)")
     parser.add_argument("--n-heldout", type=int, default=300, help="held-out A* records, from other seeds")
     parser.add_argument("--episodes", type=int, default=20, help="env episodes per policy for the team return")
@@ -212,6 +345,9 @@ def main() -> None:
     parser.add_argument("--skip-base", action="store_true", help="do not evaluate the base model")
     parser.add_argument("--references-only", action="store_true", help="only the non-LLM agreement references")
     args = parser.parse_args()
+    if args.mode == "allocate":
+        allocation_main(args)
+        return
 
     import torch
     import transformers

@@ -104,7 +104,10 @@ def add_collect(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
     parser.add_argument("--n-envs", type=int, default=1, help="envs stepped together")
     parser.add_argument("--planner", choices=("astar", "hungarian"), default="astar", help="the expert")
     parser.add_argument("--explore", type=float, default=0.1, help="probability an agent executes a random action")
-    parser.add_argument("--scale", type=float, default=10.0, help="prompt numbers are round(value * scale)")
+    parser.add_argument("--mode", choices=("actions", "allocate"), default="actions",
+                        help="actions: the expert's moves; allocate: the optimal landmark allocation")  # fmt: skip
+    parser.add_argument("--scale", type=float, default=None,
+                        help="prompt numbers are round(value * scale) (default: the prompt's, 100)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run_collect)
@@ -118,13 +121,15 @@ def run_collect(args: argparse.Namespace) -> int:
     :return: exit code
     """
     from sb3_qmix.finetune import collect_expert_dataset
-    from sb3_qmix.planners import AStarPlanner, HungarianPlanner, PlanningPrompt
+    from sb3_qmix.planners import AStarPlanner, HungarianPlanner
+    from sb3_qmix.planners.llm import default_prompt
 
     planner = AStarPlanner() if args.planner == "astar" else HungarianPlanner()
     env_kwargs = {"N": args.n_agents} if args.env.startswith("simple_spread") else None
+    prompt = default_prompt(args.mode, {"scale": args.scale} if args.scale is not None else None)
     path = collect_expert_dataset(
-        args.env, planner, n_samples=args.n_samples, path=args.output, seed=args.seed,
-        prompt=PlanningPrompt(scale=args.scale), explore=args.explore, n_envs=args.n_envs,
+        args.env, planner, n_samples=args.n_samples, path=args.output, seed=args.seed, mode=args.mode,
+        prompt=prompt, explore=args.explore, n_envs=args.n_envs,
         env_kwargs=env_kwargs, progress=not args.no_progress,
     )  # fmt: skip
     print(f"wrote {args.n_samples} records to {path}")
@@ -162,7 +167,9 @@ def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPar
         "--loss-on", choices=("actions", "vocab"), default="actions",
         help="cross-entropy over the allowed action tokens (the planner's choice) or the whole vocabulary",
     )  # fmt: skip
-    parser.add_argument("--scale", type=float, default=10.0, help="the --scale the dataset was collected with")
+    parser.add_argument("--mode", choices=("actions", "allocate"), default=None,
+                        help="the --mode the dataset was collected with (default: the records' own)")  # fmt: skip
+    parser.add_argument("--scale", type=float, default=None, help="the --scale the dataset was collected with")
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA when available)")
     parser.add_argument("--dtype", default="float32", help="float32, bfloat16 (fastest on CPUs with AMX), float16")
     parser.add_argument("--seed", type=int, default=0)
@@ -178,18 +185,20 @@ def run_finetune(args: argparse.Namespace) -> int:
     :param args: parsed arguments
     :return: exit code
     """
-    from sb3_qmix.finetune import finetune_planner
-    from sb3_qmix.planners import PlanningPrompt
+    from sb3_qmix.finetune import finetune_planner, read_dataset
+    from sb3_qmix.planners.llm import default_prompt
 
     if args.threads:
         import torch
 
         torch.set_num_threads(args.threads)
+    mode = args.mode or str(read_dataset(args.dataset)[0].get("mode", "actions"))
+    prompt = default_prompt(mode, {"scale": args.scale} if args.scale is not None else None)
     result = finetune_planner(
         args.dataset, args.base_model, args.output_dir, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
         lora_dropout=args.lora_dropout, target_modules=args.target_modules, epochs=args.epochs,
         max_steps=args.max_steps, learning_rate=args.learning_rate, batch_size=args.batch_size,
-        eval_fraction=args.eval_fraction, seed=args.seed, prompt=PlanningPrompt(scale=args.scale),
+        eval_fraction=args.eval_fraction, seed=args.seed, mode=mode, prompt=prompt,
         device=args.device, dtype=args.dtype, loss_on=args.loss_on, eval_dataset=args.eval_dataset,
         progress=not args.no_progress,
     )  # fmt: skip

@@ -33,6 +33,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("--fps", type=float, default=5.0, help="GIF frames per second")
     parser.add_argument("--expert", choices=EXPERTS, default=None, help="expert planner standing by")
     parser.add_argument("--threshold", type=float, default=None, help="uncertainty above which the expert acts")
+    parser.add_argument("--expert-mode", choices=("actions", "allocate"), default=None,
+                        help="llm expert: pick moves (actions) or allocate landmarks that A* reaches (allocate); "
+                        "default: the adapter's mode, else actions")  # fmt: skip
+    parser.add_argument("--adapter", default=None, help="llm expert: a LoRA adapter folder from `sb3-qmix finetune`")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.set_defaults(func=run)
     return parser
@@ -94,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
         if model.ensemble is None:
             print("note: the model has no mixer ensemble (ensemble_size=1), its uncertainty is 0: the expert never acts")
         try:
-            planner = make_planner(ExpertSettings(args.expert), seed=args.seed)
+            llm_kwargs = {k: v for k, v in (("mode", args.expert_mode), ("adapter", args.adapter)) if v is not None}
+            planner = make_planner(ExpertSettings(args.expert, llm_kwargs if args.expert == "llm" else {}), seed=args.seed)
         except ImportError as exc:
             print(f"sb3-qmix eval: error: {exc}", file=sys.stderr)
             return 1

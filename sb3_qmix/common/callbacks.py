@@ -204,6 +204,10 @@ class ExpertExplorationCallback(BaseCallback):
         self.logger.record("expert/n_queries", self.n_queries)
         self.logger.record("expert/n_expert_steps", self.n_expert_steps)
         self.logger.record("expert/failures", self.n_failures)
+        for counter in ("cache_hits", "cache_misses"):  # planners with a persistent answer cache (LLMPlanner(cache=))
+            value = getattr(self.planner, counter, None)
+            if value is not None:
+                self.logger.record(f"expert/{counter}", value)
         if math.isfinite(self.threshold):
             self.logger.record("expert/threshold", self.threshold)
         return True

@@ -1,8 +1,9 @@
 """OpenAIPlanner: ask any OpenAI-compatible chat-completions server (vLLM, llama.cpp, Ollama).
 
 Only the standard library is used (``urllib``), so no client package is needed. Answers are
-parsed strictly by :meth:`PlanningPrompt.parse_answer` and checked against the action mask;
-nothing a server returns is executed. Transient failures (timeouts, refused connections,
+parsed strictly by :meth:`PlanningPrompt.parse_answer` and checked against the action mask
+(in allocation mode by :meth:`AllocationPrompt.parse_answer`: every agent an existing landmark,
+no landmark twice); nothing a server returns is executed. Transient failures (timeouts, refused connections,
 HTTP 5xx/429, malformed or unparsable answers) are retried a bounded number of times, then
 :class:`~sb3_qmix.planners.PlannerError` is raised, which the expert callback counts before
 falling back to the learner's own action.
@@ -23,6 +24,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
+from sb3_qmix.planners.allocation import AllocationExecutor, AllocationPrompt
 from sb3_qmix.planners.base import BasePlanner
 from sb3_qmix.planners.prompts import AnswerParseError, PlannerError, PlanningPrompt
 from sb3_qmix.planners.tasks import TaskLike
@@ -59,7 +61,15 @@ class OpenAIPlanner(BasePlanner):
     :param base_url: the server's OpenAI API root, e.g. ``http://127.0.0.1:8080/v1``
     :param model: the model name the server knows
     :param task: task adapter, its name, or an env to look it up from
-    :param prompt: prompt and answer format, shared with :class:`LLMPlanner` and fine-tuning
+    :param mode: ``"actions"``: the server names every agent's move; ``"allocate"``: it names
+        every agent's landmark (:class:`~sb3_qmix.planners.allocation.AllocationPrompt`) and
+        :class:`~sb3_qmix.planners.AStarPlanner` executes the allocation. An answer naming a
+        missing landmark or one landmark for two agents is an invalid answer (retried, then
+        :class:`~sb3_qmix.planners.PlannerError`)
+    :param prompt: prompt and answer format, shared with :class:`LLMPlanner` and fine-tuning;
+        the mode's default when None
+    :param allocate_every: allocation mode: planner calls an allocation is executed for before
+        the server is asked again about the same world
     :param api_key: sent as ``Authorization: Bearer ...`` when given
     :param timeout: seconds a connection or read may block before the attempt fails
     :param max_retries: further attempts after a transient failure (total attempts = 1 + this)
@@ -80,7 +90,9 @@ class OpenAIPlanner(BasePlanner):
         model: str = "default",
         *,
         task: TaskLike = "simple_spread",
-        prompt: PlanningPrompt | None = None,
+        mode: str = "actions",
+        prompt: PlanningPrompt | AllocationPrompt | None = None,
+        allocate_every: int = 1,
         api_key: str | None = None,
         timeout: float = 30.0,
         max_retries: int = 2,
@@ -101,8 +113,14 @@ class OpenAIPlanner(BasePlanner):
         if timeout <= 0 or max_retries < 0 or backoff < 0 or max_workers < 1:
             raise ValueError("need timeout > 0, max_retries >= 0, backoff >= 0 and max_workers >= 1")
         self.url = base_url.rstrip("/") + "/chat/completions"
+        if mode not in ("actions", "allocate"):
+            raise ValueError(f"mode must be 'actions' or 'allocate', got {mode!r}")
         self.model = model
-        self.prompt = prompt if prompt is not None else PlanningPrompt()
+        self.mode = mode
+        self.prompt = prompt if prompt is not None else (PlanningPrompt() if mode == "actions" else AllocationPrompt())
+        if getattr(self.prompt, "mode", "actions") != mode:
+            raise ValueError(f"prompt {type(self.prompt).__name__} is for mode={self.prompt.mode!r}, not mode={mode!r}")
+        self.allocator = AllocationExecutor(self.task, allocate_every) if mode == "allocate" else None
         self.api_key = api_key
         self.timeout = float(timeout)
         self.max_retries = int(max_retries)
@@ -133,7 +151,23 @@ class OpenAIPlanner(BasePlanner):
             "max_tokens": self.max_tokens or 12 * n_agents + 16,
             "stream": False,
         }
-        if self.response_format is not None:
+        if self.response_format is not None and self.mode == "allocate":
+            n_landmarks = action_mask.shape[-1]  # in allocation mode the "mask" is over landmarks
+            schema = {
+                "type": "object",
+                "properties": {
+                    "landmarks": {
+                        "type": "array",
+                        "items": {"enum": list(range(1, n_landmarks + 1))},
+                        "uniqueItems": n_agents <= n_landmarks,
+                        "minItems": n_agents,
+                        "maxItems": n_agents,
+                    }
+                },
+                "required": ["landmarks"],
+                "additionalProperties": False,
+            }
+        elif self.response_format is not None:
             schema = {
                 "type": "object",
                 "properties": {
@@ -148,10 +182,10 @@ class OpenAIPlanner(BasePlanner):
                 "required": ["actions"],
                 "additionalProperties": False,
             }
-            if self.response_format == "json_schema":
-                body["response_format"] = {"type": "json_schema", "json_schema": {"name": "joint_action", "schema": schema}}
-            else:  # llama.cpp's and llama-cpp-python's spelling
-                body["response_format"] = {"type": "json_object", "schema": schema}
+        if self.response_format == "json_schema":
+            body["response_format"] = {"type": "json_schema", "json_schema": {"name": "joint_action", "schema": schema}}
+        elif self.response_format == "json_object":  # llama.cpp's and llama-cpp-python's spelling
+            body["response_format"] = {"type": "json_object", "schema": schema}
         body.update(self.extra_body)
         return body
 
@@ -197,12 +231,19 @@ class OpenAIPlanner(BasePlanner):
 
         :param text: the user message (a rendered planning prompt)
         :param n_agents: number of agents
-        :param action_mask: available actions, shape (n_agents, n_actions)
-        :return: actions, shape (n_agents,), valid under the mask
+        :param action_mask: available actions, shape (n_agents, n_actions); in allocation mode
+            any array of shape (n_agents, n_landmarks)
+        :return: actions, shape (n_agents,), valid under the mask; in allocation mode each
+            agent's landmark (0-based), distinct while there are enough
         :raises PlannerError: after ``1 + max_retries`` failed attempts, or at once for a
             non-transient HTTP error (e.g. 401, 404)
         """
         body = self._body(text, n_agents, action_mask)
+        if self.mode == "allocate":
+            n_landmarks = action_mask.shape[-1]
+            parse = lambda answer: self.prompt.parse_answer(answer, n_agents, n_landmarks)  # noqa: E731
+        else:
+            parse = lambda answer: self.prompt.parse_answer(answer, n_agents, action_mask)  # noqa: E731
         last: Exception | None = None
         for attempt in range(self.max_retries + 1):
             if attempt:
@@ -210,7 +251,7 @@ class OpenAIPlanner(BasePlanner):
                     self.stats["retries"] += 1
                 time.sleep(self.backoff * 2 ** (attempt - 1))
             try:
-                return self.prompt.parse_answer(self._post(body), n_agents, action_mask)
+                return parse(self._post(body))
             except AnswerParseError as err:
                 with self._lock:
                     self.stats["invalid"] += 1
@@ -224,6 +265,21 @@ class OpenAIPlanner(BasePlanner):
     # -- the planner interface ------------------------------------------------------------------
 
     def _plan(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
+        if self.allocator is not None:
+            return self.allocator.plan(obs, action_mask, lambda envs: self.allocate(obs[envs]))
+        return self._ask_all(obs, action_mask)
+
+    def allocate(self, obs: np.ndarray) -> np.ndarray:
+        """Ask the server for each environment's allocation (allocation mode).
+
+        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)
+        :return: landmark index (0-based) of each agent, shape (n_envs, n_agents)
+        :raises PlannerError: when an environment's answer stays invalid or the server fails
+        """
+        view = self.task.parse(obs)
+        return self._ask_all(obs, np.ones((view.n_envs, view.n_agents, view.landmark_pos.shape[1]), dtype=np.int8))
+
+    def _ask_all(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
         view = self.task.parse(obs)
         n_envs, n_agents, n_actions = action_mask.shape
         texts = [self.prompt.render(view, e, n_actions).text for e in range(n_envs)]

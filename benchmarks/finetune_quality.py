@@ -265,7 +265,15 @@ def allocation_main(args: argparse.Namespace) -> None:
 
     for name in list(summary["agreement"]):
         report(name)
-    policies: dict[str, Any] = {"A*": AStarPlanner()}
+    summary["team_return"] = {}
+
+    def drive(name: str, planner: Any) -> None:
+        summary["team_return"][name] = value = team_returns(planner, args.episodes, args.n_agents, args.episode_seed,
+                                                             args.seed)  # fmt: skip
+        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+
+    drive("A*", AStarPlanner())
     base = LLMPlanner(mode="allocate", seed=args.seed, progress=False)
     if not args.skip_base:
         for decoding in ("sequential", "joint"):
@@ -274,7 +282,7 @@ def allocation_main(args: argparse.Namespace) -> None:
             summary["agreement"][name] = allocation_agreement(base.allocate, heldout)
             report(name)
         base.decoding = "sequential"
-        policies["base Gemma 3 270M + A*"] = base
+        drive("base Gemma 3 270M + A* (sequential)", base)
     summary["finetunes"] = []
     for n in sweep:
         adapter = out / f"lora-{n}"
@@ -283,6 +291,7 @@ def allocation_main(args: argparse.Namespace) -> None:
             train[:n], None, adapter, mode="allocate", lora_r=args.lora_r,
             lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
             learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
+            lora_layers=args.lora_layers,
             training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
         )  # fmt: skip
         row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4), "load_before": load,
@@ -298,13 +307,10 @@ def allocation_main(args: argparse.Namespace) -> None:
         print(f"fine-tuned on {n}: {result.steps} steps, {row['seconds']} s wall, {row['cpu_seconds']} s CPU, "
               f"loss {result.train_loss:.3f}", flush=True)  # fmt: skip
         (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        tuned.decoding = "sequential"
-        policies["fine-tuned Gemma 3 270M + A*"] = tuned  # the largest sample count's adapter drives the env
-    summary["team_return"] = {}
-    for name, planner in policies.items():
-        summary["team_return"][name] = team_returns(planner, args.episodes, args.n_agents, args.episode_seed, args.seed)
-        value = summary["team_return"][name]
-        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
+        for decoding in ("sequential", "joint"):
+            tuned.decoding = decoding
+            drive(f"fine-tuned on {n} + A* ({decoding})", tuned)
+        del tuned
     summary["load_after"] = load_avg()
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.results:
@@ -328,6 +334,7 @@ def main() -> None:
     parser.add_argument("--max-steps", type=int, default=-1)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--lora-r", type=int, default=16)
+    parser.add_argument("--lora-layers", type=int, default=None, help="adapt only the last K decoder layers")
     parser.add_argument("--lora-alpha", type=int, default=32)
     parser.add_argument("--lora-dropout", type=float, default=0.0)
     parser.add_argument("--batch-size", type=int, default=8)

@@ -35,12 +35,17 @@ def test_prompt_states_the_pairing_costs_and_nothing_else() -> None:
     assert prompt.instructions.startswith("Give each of the 4 agents its own landmark (1-4)")
     rows = prompt.state.splitlines()
     assert len(rows) == 4
-    dist = np.linalg.norm(view.agent_pos[0][:, None] - view.landmark_pos[0][None], axis=-1)
+    dist = np.rint(np.linalg.norm(view.agent_pos[0][:, None] - view.landmark_pos[0][None], axis=-1) * 100).astype(int)
     for i, row in enumerate(rows):
-        label, numbers = row.split(":")
+        label, cells = row.split(":")
         assert int(label) == i + 1
-        assert [int(x) for x in numbers.split()] == np.rint(dist[i] * 100).astype(int).tolist()
+        pairs = [tuple(int(x) for x in cell.split("=")) for cell in cells.split()]
+        assert sorted(k for k, _ in pairs) == [1, 2, 3, 4]  # every landmark once, with its distance
+        assert all(d == dist[i, k - 1] for k, d in pairs)
+        assert [d for _, d in pairs] == sorted(dist[i].tolist())  # the agent's own row sorted, nearest first
     assert "agent" not in prompt.state  # no answer lines, no assignment: only the cost rows
+    plain = AllocationPrompt(ranked=False)
+    assert plain.version == "ap1" and plain.describe(view, 0).splitlines()[0] == "1: " + " ".join(map(str, dist[0]))
 
 
 def test_answer_round_trip_and_invalid_answers() -> None:

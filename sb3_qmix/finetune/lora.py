@@ -243,6 +243,7 @@ def finetune_planner(
     lora_alpha: int = 32,
     lora_dropout: float = 0.05,
     target_modules: list[str] | str | None = None,
+    lora_layers: int | None = None,
     epochs: float = 1.0,
     max_steps: int = -1,
     learning_rate: float = 2e-4,
@@ -275,6 +276,8 @@ def finetune_planner(
     :param lora_dropout: dropout on the LoRA input
     :param target_modules: module names to adapt; the attention and MLP projections present
         in the model when None, or ``"all-linear"``
+    :param lora_layers: adapt only the last ``lora_layers`` decoder layers (None: all). The
+        backward pass then stops at the lowest adapted layer, so each step costs less
     :param epochs: passes over the training records (ignored when ``max_steps`` > 0)
     :param max_steps: stop after this many optimisation steps (-1: use ``epochs``)
     :param learning_rate: AdamW learning rate
@@ -349,8 +352,17 @@ def finetune_planner(
     if target_modules is None:
         present = {name.rsplit(".", 1)[-1] for name, _ in planner.model.named_modules()}
         target_modules = [m for m in DEFAULT_TARGET_MODULES if m in present] or "all-linear"
+    layers: dict[str, Any] = {}
+    if lora_layers is not None:
+        config = planner.model.config
+        config = config.get_text_config() if hasattr(config, "get_text_config") else config
+        n_layers = int(config.num_hidden_layers)
+        if not 1 <= lora_layers <= n_layers:
+            raise ValueError(f"lora_layers must be in 1..{n_layers} (the model's layers), got {lora_layers}")
+        layers["layers_to_transform"] = list(range(n_layers - lora_layers, n_layers))
     lora = peft.LoraConfig(
-        r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=target_modules, task_type="CAUSAL_LM"
+        r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=target_modules, task_type="CAUSAL_LM",
+        **layers,
     )
     model = peft.get_peft_model(planner.model, lora)  # injects LoRA layers into planner.model in place
 

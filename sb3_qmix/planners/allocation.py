@@ -88,15 +88,20 @@ def decode_allocation(scores: np.ndarray, decoding: str = "sequential") -> np.nd
 class AllocationPrompt:
     """The allocation question for a point-mass world (simple_spread) and its answer format.
 
-    Prompt (N agents; distances as integers in units of ``1 / scale``, one row per agent, the
-    landmarks in a fixed order)::
+    Prompt (N agents; distances as integers in units of ``1 / scale``; one row per agent, its
+    landmarks nearest first as ``landmark=distance``)::
 
         Give each of the 3 agents its own landmark (1-3) so that the summed distance is
-        smallest. Row i lists agent i's distance to landmarks 1-3 in hundredths. Answer one
-        line per agent, 'agent i: landmark'.
-        1: 53 120 88
-        2: 141 37 95
-        3: 60 72 18
+        smallest. Row i lists agent i's landmarks, nearest first, as landmark=distance in
+        hundredths. Answer one line per agent, 'agent i: landmark'.
+        1: 1=53 3=88 2=120
+        2: 2=37 3=95 1=141
+        3: 3=18 1=60 2=72
+
+    Every number is a fact about the world (a pairing's distance); the order only sorts each
+    agent's own row. Nothing says which agent should yield when two agents' nearest landmarks
+    coincide: that is the allocation the model is asked for. ``ranked=False`` writes the plain
+    distance matrix instead (``1: 53 120 88``, landmarks in index order; format ``ap1``).
 
     Answer: ``agent 1: 1`` ... (:meth:`format_answer`); a local model is scored for each
     agent right after the cue ``agent i: `` (:meth:`cue`), over the landmark labels
@@ -104,21 +109,24 @@ class AllocationPrompt:
 
     :param scale: distances are written as ``round(distance * scale)``; 100 (hundredths) keeps
         each number to at most three digits in simple_spread
+    :param ranked: each row lists the agent's landmarks nearest first (format ``ap2``, the
+        default); False: the distances in landmark order (format ``ap1``)
     """
 
-    #: changes whenever the text format changes, so adapters and datasets can be checked against it
-    version = "ap1"
     #: the planner mode this prompt serves
     mode = "allocate"
 
-    def __init__(self, scale: float = 100.0) -> None:
+    def __init__(self, scale: float = 100.0, ranked: bool = True) -> None:
         if scale <= 0:
             raise ValueError(f"scale must be positive, got {scale}")
         self.scale = float(scale)
+        self.ranked = bool(ranked)
+        #: changes whenever the text format changes, so adapters and datasets can be checked against it
+        self.version = "ap2" if self.ranked else "ap1"
 
-    def config(self) -> dict[str, float]:
+    def config(self) -> dict[str, float | bool]:
         """:return: the constructor arguments, as recorded with an adapter"""
-        return {"scale": self.scale}
+        return {"scale": self.scale, "ranked": self.ranked}
 
     # -- prompt -----------------------------------------------------------------------------
 
@@ -132,10 +140,14 @@ class AllocationPrompt:
         """
         unit = "hundredths" if self.scale == 100 else ("tenths" if self.scale == 10 else f"units of 1/{self.scale:g}")
         own = "its own landmark" if n_landmarks >= n_agents else "a landmark"
+        rows = (
+            "Row i lists agent i's landmarks, nearest first, as landmark=distance"
+            if self.ranked
+            else f"Row i lists agent i's distance to landmarks 1-{n_landmarks}"
+        )
         return (
             f"Give each of the {n_agents} agents {own} (1-{n_landmarks}) so that the summed distance is smallest. "
-            f"Row i lists agent i's distance to landmarks 1-{n_landmarks} in {unit}. "
-            "Answer one line per agent, 'agent i: landmark'.\n"
+            f"{rows} in {unit}. Answer one line per agent, 'agent i: landmark'.\n"
         )
 
     def costs(self, view: WorldView, env: int) -> np.ndarray:
@@ -155,7 +167,12 @@ class AllocationPrompt:
         :param env: which environment
         :return: the text, without a trailing newline
         """
-        return "\n".join(f"{i + 1}: " + " ".join(str(c) for c in row) for i, row in enumerate(self.costs(view, env)))
+        lines = []
+        for i, row in enumerate(self.costs(view, env)):
+            order = np.argsort(row, kind="stable")  # stable: equal distances keep landmark order
+            cells = [f"{k + 1}={row[k]}" for k in order] if self.ranked else [str(c) for c in row]
+            lines.append(f"{i + 1}: " + " ".join(cells))
+        return "\n".join(lines)
 
     def render(self, view: WorldView, env: int, n_actions: int | None = None) -> Prompt:
         """The prompt for one environment of a batch.

@@ -18,22 +18,13 @@ Usage::
 
     nice -n 10 python benchmarks/llm_latency.py --threads 2 --queries 30 --unconstrained 10
 
-Measured (2-core Xeon with AVX512-BF16/AMX, shared with other jobs, so wall times are upper
-bounds; N=3, 149 tokens run per query: 134 state + 15 cue tokens after a cached 128-token prefix):
+With ``--sweep``: the median query latency of both modes at N = 3, 5 and 8 (``--sweep-n``), the
+actions mode at both prompt resolutions (``--sweep-scales``; tenths and hundredths) and the
+allocation mode's A* step that executes the allocation, in one table::
 
-=================  ========  =========================  ====================  =======
-variant            dtype     median wall, 2 threads     CPU per query         invalid
-=================  ========  =========================  ====================  =======
-shipped            bfloat16  164 ms (load 2.2),         326-393 ms (2 thr.),  0 %
-                             227 ms (load 4.7)          229 ms (1 thread)
-no prefix cache    bfloat16  285-318 ms                 546-553 ms            0 %
-float32            float32   283 ms (load 2.2)          557 ms                0 %
-unconstrained      float32   10.5 s per answer          -                     100 %
-=================  ========  =========================  ====================  =======
+    nice -n 10 python benchmarks/llm_latency.py --sweep --threads 2 --queries 20
 
-What bounds it: about 55 % of the time is the 126 linear layers (bfloat16 on AMX), 20 %
-attention (head size 256, 277 keys), the rest Gemma's per-layer norms, GELU and rotary
-embeddings; the vocabulary head costs nothing (5 rows). Fewer prompt tokens is the lever left.
+Figures and the commands that produced them are in docs/results.md.
 """
 
 from __future__ import annotations
@@ -83,8 +74,56 @@ def time_queries(planner: object, batch: list[dict[str, np.ndarray]], warmup: in
     }
 
 
+def sweep(args: argparse.Namespace) -> None:
+    """Median query latency per mode, number of agents and (actions mode) prompt resolution."""
+    import torch
+
+    from sb3_qmix.planners import AStarPlanner, LLMPlanner, PlanningPrompt
+    from sb3_qmix.planners.allocation import AllocationPrompt
+
+    torch.set_num_threads(args.threads)
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    print(f"# LLMPlanner query latency sweep, {args.queries} queries per row, torch threads={args.threads}")
+    print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load[0]:.1f} at start")
+    print(f"# command: nice -n 10 python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
+    base = LLMPlanner(seed=args.seed, progress=False)
+    rows = []
+    for n in (int(x) for x in args.sweep_n.split(",")):
+        batch = observations(n, args.warmup + args.queries, args.seed)
+        variants: list[tuple[str, object]] = [
+            (f"actions, 1/{scale:g}", PlanningPrompt(scale=float(scale))) for scale in args.sweep_scales.split(",")
+        ]
+        variants.append(("allocate", AllocationPrompt()))
+        for name, prompt in variants:
+            planner = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)
+            prefix, state = planner.prompt_ids(planner.prompts_for(batch[0]["obs"][None])[0])
+            run = len(state) + sum(len(c) for c in planner.cue_ids(n))
+            # in allocation mode the query is the model's allocation; A* is timed on its own row
+            query = _Query(lambda obs, p=planner: p.allocate(obs["obs"][None])) if planner.mode == "allocate" else planner
+            timing = time_queries(query, batch, args.warmup)
+            rows.append((n, name, len(prefix), run, timing))
+            print(f"  N={n} {name:<16} done", flush=True)
+        timing = time_queries(AStarPlanner(), batch, args.warmup)
+        rows.append((n, "A* step (executes)", 0, 0, timing))
+    print(f"\n{'N':>2} {'variant':<20} {'prefix':>6} {'run':>5} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8}")
+    for n, name, prefix_len, run, t in rows:
+        ms = f"{t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f}"
+        print(f"{n:>2} {name:<20} {prefix_len:>6} {run:>5} {ms}")
+    print("(prefix = cached instruction tokens, run = state + cue tokens run per query; CPU ms = process time)")
+
+
+class _Query:
+    """Wraps a callable as an object with ``predict`` (what ``time_queries`` times)."""
+
+    def __init__(self, fn: object) -> None:
+        self.predict = fn
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--sweep", action="store_true", help="both modes at N = --sweep-n (see the module docstring)")
+    parser.add_argument("--sweep-n", default="3,5,8")
+    parser.add_argument("--sweep-scales", default="10,100", help="actions-mode prompt resolutions in the sweep")
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--queries", type=int, default=30, help="timed queries per variant (after warm-up)")
     parser.add_argument("--warmup", type=int, default=3)
@@ -93,6 +132,9 @@ def main() -> None:
     parser.add_argument("--variants", default="shipped,no-prefix-cache,float32")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args()
+    if args.sweep:
+        sweep(args)
+        return
 
     import torch
 
@@ -106,7 +148,7 @@ def main() -> None:
     print(f"# command: nice -n 10 python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
 
     start = time.perf_counter()
-    shipped = LLMPlanner(seed=args.seed)
+    shipped = LLMPlanner(seed=args.seed, progress=False)
     print(f"model load (from cache) {time.perf_counter() - start:.1f} s, dtype {shipped.dtype}, device {shipped.device}")
     prefix, state = shipped.prompt_ids(shipped.prompts_for(batch[0]["obs"][None])[0])
     cues = sum(len(c) for c in shipped.cue_ids(args.n_agents))

@@ -139,3 +139,23 @@ def test_collect_then_finetune_from_the_command_line(tmp_path):
         "--batch-size", "4", "--eval-fraction", "0.25", "--loss-on", "actions", "--no-progress", "--threads", "1",
     ])  # fmt: skip
     assert code == 0 and (out / "adapter_config.json").exists()
+
+
+def test_collect_then_finetune_in_allocation_mode(tmp_path):
+    pytest.importorskip("peft")
+    import json
+
+    from sb3_qmix.planners.llm import PLANNER_CONFIG_FILE, tiny_random_llm
+
+    model, tokenizer = tiny_random_llm()
+    model.save_pretrained(tmp_path / "tiny")
+    tokenizer.save_pretrained(tmp_path / "tiny")
+    data = tmp_path / "alloc.jsonl"
+    assert main(["collect", "-o", str(data), "--mode", "allocate", "--n-samples", "8", "--no-progress"]) == 0
+    assert json.loads(data.read_text().splitlines()[0])["mode"] == "allocate"
+    out = tmp_path / "lora"
+    code = main([
+        "finetune", str(data), "-o", str(out), "--base-model", str(tmp_path / "tiny"), "--max-steps", "1",
+        "--batch-size", "4", "--eval-fraction", "0", "--no-progress", "--threads", "1",
+    ])  # fmt: skip
+    assert code == 0 and json.loads((out / PLANNER_CONFIG_FILE).read_text())["mode"] == "allocate"

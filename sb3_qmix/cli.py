@@ -157,6 +157,7 @@ def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPar
     parser.add_argument("--lora-alpha", type=int, default=32)
     parser.add_argument("--lora-dropout", type=float, default=0.05)
     parser.add_argument("--target-modules", nargs="+", default=None, help="module names (default: attention + MLP)")
+    parser.add_argument("--lora-layers", type=int, default=None, help="adapt only the last K decoder layers (default: all)")
     parser.add_argument("--epochs", type=float, default=1.0)
     parser.add_argument("--max-steps", type=int, default=-1, help="stop after this many steps (-1: use --epochs)")
     parser.add_argument("--learning-rate", type=float, default=2e-4)
@@ -196,7 +197,7 @@ def run_finetune(args: argparse.Namespace) -> int:
     prompt = default_prompt(mode, {"scale": args.scale} if args.scale is not None else None)
     result = finetune_planner(
         args.dataset, args.base_model, args.output_dir, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
-        lora_dropout=args.lora_dropout, target_modules=args.target_modules, epochs=args.epochs,
+        lora_dropout=args.lora_dropout, target_modules=args.target_modules, lora_layers=args.lora_layers, epochs=args.epochs,
         max_steps=args.max_steps, learning_rate=args.learning_rate, batch_size=args.batch_size,
         eval_fraction=args.eval_fraction, seed=args.seed, mode=mode, prompt=prompt,
         device=args.device, dtype=args.dtype, loss_on=args.loss_on, eval_dataset=args.eval_dataset,

@@ -71,10 +71,11 @@ def check_expert_files(config: ExperimentConfig) -> None:
         return
     adapter = expert.planner_kwargs.get("adapter")
     if adapter is not None and not os.path.isdir(adapter):
+        mode = expert.planner_kwargs.get("mode") or "actions"
         raise ConfigError(
             f"{config.source or config.name}: expert.planner_kwargs.adapter: the LoRA adapter folder {adapter!r} does "
             f"not exist (relative paths are from the current directory, {os.getcwd()}). Fix: make it with "
-            f"`sb3-qmix collect -o expert.jsonl` then `sb3-qmix finetune expert.jsonl -o {adapter}`, or point "
+            f"`sb3-qmix collect --mode {mode} -o expert.jsonl` then `sb3-qmix finetune expert.jsonl -o {adapter}`, or point "
             "'adapter' at an existing adapter."
         )
 

@@ -6,6 +6,7 @@ transformers or torch's model code.
 
 from typing import Any
 
+from sb3_qmix.planners.allocation import AllocationPrompt
 from sb3_qmix.planners.astar import AStarPlanner
 from sb3_qmix.planners.base import BasePlanner, check_actions, masked_argmin
 from sb3_qmix.planners.greedy import HungarianPlanner, hungarian_assignment
@@ -34,6 +35,7 @@ def __getattr__(name: str) -> Any:
 
 __all__ = [
     "AStarPlanner",
+    "AllocationPrompt",
     "AnswerParseError",
     "BasePlanner",
     "ConversationTemplate",

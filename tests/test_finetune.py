@@ -232,3 +232,18 @@ def test_finetune_with_a_separate_held_out_set(astar_dataset: Path, tiny: tuple,
                               training_args={"warmup_steps": 0.5}, progress=False)  # fmt: skip
     assert result.n_train == 20 and result.n_eval == 10 and result.steps == 1  # the callback stopped it
     assert result.eval_accuracy is not None and np.isfinite(result.train_loss)
+
+
+def test_lora_layers_adapts_only_the_last_layers(astar_dataset: Path, tiny: tuple, tmp_path: Path) -> None:
+    from safetensors.torch import load_file
+
+    from sb3_qmix.finetune import finetune_planner
+
+    model, tokenizer = tiny
+    finetune_planner(astar_dataset, copy.deepcopy(model), tmp_path / "lora", tokenizer=tokenizer, max_steps=1,
+                     batch_size=4, eval_fraction=0.0, lora_layers=1, progress=False)  # fmt: skip
+    names = list(load_file(str(tmp_path / "lora" / "adapter_model.safetensors")))
+    assert names and all(".layers.1." in n for n in names)  # the tiny model has layers 0 and 1
+    with pytest.raises(ValueError, match="lora_layers must be in 1..2"):
+        finetune_planner(astar_dataset, copy.deepcopy(model), tmp_path / "x", tokenizer=tokenizer, max_steps=1,
+                         lora_layers=3, progress=False)  # fmt: skip

@@ -267,11 +267,17 @@ def allocation_main(args: argparse.Namespace) -> None:
         report(name)
     summary["team_return"] = {}
 
+    def save() -> None:  # after every measurement: a run stopped early keeps what it measured
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        if args.results:
+            Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+            Path(args.results).write_text(json.dumps(summary, indent=2))
+
     def drive(name: str, planner: Any) -> None:
         summary["team_return"][name] = value = team_returns(planner, args.episodes, args.n_agents, args.episode_seed,
                                                              args.seed)  # fmt: skip
         print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+        save()
 
     drive("A*", AStarPlanner())
     base = LLMPlanner(mode="allocate", seed=args.seed, progress=False)
@@ -306,16 +312,13 @@ def allocation_main(args: argparse.Namespace) -> None:
         summary["finetunes"].append(row)
         print(f"fine-tuned on {n}: {result.steps} steps, {row['seconds']} s wall, {row['cpu_seconds']} s CPU, "
               f"loss {result.train_loss:.3f}", flush=True)  # fmt: skip
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        for decoding in ("sequential", "joint"):
+        save()
+        for decoding in args.drive_decodings.split(","):
             tuned.decoding = decoding
             drive(f"fine-tuned on {n} + A* ({decoding})", tuned)
         del tuned
     summary["load_after"] = load_avg()
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if args.results:
-        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.results).write_text(json.dumps(summary, indent=2))
+    save()
 
 
 def main() -> None:
@@ -335,6 +338,8 @@ def main() -> None:
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--lora-r", type=int, default=16)
     parser.add_argument("--lora-layers", type=int, default=None, help="adapt only the last K decoder layers")
+    parser.add_argument("--drive-decodings", default="sequential,joint",
+                        help="allocation mode: decodings whose LLM + A* team return is measured per adapter")  # fmt: skip
     parser.add_argument("--lora-alpha", type=int, default=32)
     parser.add_argument("--lora-dropout", type=float, default=0.0)
     parser.add_argument("--batch-size", type=int, default=8)

@@ -91,7 +91,7 @@ def sweep(args: argparse.Namespace) -> None:
     for n in (int(x) for x in args.sweep_n.split(",")):
         batch = observations(n, args.warmup + args.queries, args.seed)
         variants: list[tuple[str, object]] = [
-            (f"actions, 1/{scale:g}", PlanningPrompt(scale=float(scale))) for scale in args.sweep_scales.split(",")
+            (f"actions, 1/{float(scale):g}", PlanningPrompt(scale=float(scale))) for scale in args.sweep_scales.split(",")
         ]
         variants.append(("allocate", AllocationPrompt()))
         for name, prompt in variants:

@@ -90,10 +90,12 @@ def sweep(args: argparse.Namespace) -> None:
     rows = []
     for n in (int(x) for x in args.sweep_n.split(",")):
         batch = observations(n, args.warmup + args.queries, args.seed)
+        modes = args.sweep_modes.split(",")
         variants: list[tuple[str, object]] = [
             (f"actions, 1/{float(scale):g}", PlanningPrompt(scale=float(scale))) for scale in args.sweep_scales.split(",")
-        ]
-        variants.append(("allocate", AllocationPrompt()))
+        ] if "actions" in modes else []  # fmt: skip
+        if "allocate" in modes:
+            variants.append(("allocate", AllocationPrompt()))
         for name, prompt in variants:
             planner = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)
             prefix, state = planner.prompt_ids(planner.prompts_for(batch[0]["obs"][None])[0])
@@ -102,7 +104,8 @@ def sweep(args: argparse.Namespace) -> None:
             query = _Query(lambda obs, p=planner: p.allocate(obs["obs"][None])) if planner.mode == "allocate" else planner
             timing = time_queries(query, batch, args.warmup)
             rows.append((n, name, len(prefix), run, timing))
-            print(f"  N={n} {name:<16} done", flush=True)
+            print(f"  N={n} {name:<16} median {timing['median_ms']:.0f} ms, CPU {timing['cpu_median_ms']:.0f} ms, "
+                  f"{run} tokens run", flush=True)  # fmt: skip
         timing = time_queries(AStarPlanner(), batch, args.warmup)
         rows.append((n, "A* step (executes)", 0, 0, timing))
     print(f"\n{'N':>2} {'variant':<20} {'prefix':>6} {'run':>5} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8}")
@@ -124,6 +127,7 @@ def main() -> None:
     parser.add_argument("--sweep", action="store_true", help="both modes at N = --sweep-n (see the module docstring)")
     parser.add_argument("--sweep-n", default="3,5,8")
     parser.add_argument("--sweep-scales", default="10,100", help="actions-mode prompt resolutions in the sweep")
+    parser.add_argument("--sweep-modes", default="actions,allocate", help="modes in the sweep")
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--queries", type=int, default=30, help="timed queries per variant (after warm-up)")
     parser.add_argument("--warmup", type=int, default=3)

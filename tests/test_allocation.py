@@ -96,9 +96,11 @@ def test_astar_executes_a_given_allocation() -> None:
     env = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=3, max_cycles=40))
     obs, _ = env.reset(seed=1)
     batch = {k: v[None] for k, v in obs.items()}
-    optimal = hungarian_assignment(*(lambda v: (v.agent_pos, v.landmark_pos))(planner.task.parse(batch["obs"])))
+    view = planner.task.parse(batch["obs"])
+    optimal = hungarian_assignment(view.agent_pos, view.landmark_pos)
     # the Hungarian assignment given explicitly is what A* does on its own
-    np.testing.assert_array_equal(planner.plan_assigned(batch["obs"], batch["action_mask"], optimal), planner.predict(batch)[0])
+    given = planner.plan_assigned(batch["obs"], batch["action_mask"], optimal)
+    np.testing.assert_array_equal(given, planner.predict(batch)[0])
     other = np.roll(optimal, 1, axis=1)  # a different, valid allocation: each agent must reach *its* landmark
     for _ in range(40):
         actions = planner.plan_assigned(obs["obs"][None], obs["action_mask"][None], other)[0]

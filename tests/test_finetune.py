@@ -103,7 +103,8 @@ def test_finetune_saves_an_adapter_that_changes_the_planner(astar_dataset: Path,
     config = json.loads((out / PLANNER_CONFIG_FILE).read_text())
     assert config["base_model"] == "<object>" and config["prompt"]["scale"] == 100.0
     assert config["mode"] == "actions" and config["prompt_format"] == "pp1"
-    assert config["chat_template"] == {"before": "<bos><start_of_turn>user\n", "after": "<end_of_turn>\n<start_of_turn>model\n"}
+    gemma = {"before": "<bos><start_of_turn>user\n", "after": "<end_of_turn>\n<start_of_turn>model\n"}
+    assert config["chat_template"] == gemma
     assert not (out / "trainer").exists()  # no Trainer checkpoints left behind
 
     records = read_dataset(astar_dataset)[:4]

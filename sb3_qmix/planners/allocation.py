@@ -280,9 +280,7 @@ class AllocationExecutor:
     def _key(landmarks: np.ndarray) -> bytes:
         return np.round(np.asarray(landmarks, dtype=np.float64), 4).tobytes()
 
-    def plan(
-        self, obs: np.ndarray, action_mask: np.ndarray, allocate: Callable[[np.ndarray], np.ndarray]
-    ) -> np.ndarray:
+    def plan(self, obs: np.ndarray, action_mask: np.ndarray, allocate: Callable[[np.ndarray], np.ndarray]) -> np.ndarray:
         """Joint actions that carry out each world's allocation.
 
         :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)

@@ -22,7 +22,6 @@ if TYPE_CHECKING:
     import torch
 
 
-
 @dataclass
 class TreeBatch:
     """Model inputs for a batch of prompt rows, each ending in one branch per agent.

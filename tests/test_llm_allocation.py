@@ -198,10 +198,9 @@ def test_adapter_under_another_mode_or_prompt_is_refused(tiny: tuple, allocation
     with pytest.raises(ValueError, match="fine-tuned for mode='allocate', not mode='actions'"):
         LLMPlanner(copy.deepcopy(model), tokenizer, adapter=allocation_adapter, mode="actions")
 
-    class Other(AllocationPrompt):
-        version = "ap-other"
-
-    with pytest.raises(ValueError, match="prompt format .ap2."):
-        LLMPlanner(copy.deepcopy(model), tokenizer, adapter=allocation_adapter, prompt=Other())
+    other = AllocationPrompt()
+    other.version = "ap-other"  # a prompt of another format version
+    with pytest.raises(ValueError, match="prompt format 'ap2'"):
+        LLMPlanner(copy.deepcopy(model), tokenizer, adapter=allocation_adapter, prompt=other)
     with pytest.raises(ValueError, match="chat template"):
         LLMPlanner(copy.deepcopy(model), tokenizer, adapter=allocation_adapter, chat_template="gemma")

@@ -188,3 +188,23 @@ def test_gif_caption_sits_above_the_arena_and_names_no_uncertainty_without_an_en
     band = caption_height(arena.shape[0])
     assert image.size == (arena.shape[1], arena.shape[0] + band), "the band is added, not drawn over the arena"
     np.testing.assert_array_equal(np.asarray(image)[band:], arena[..., :3])
+
+
+def test_collect_then_finetune_in_allocation_mode(tmp_path):
+    pytest.importorskip("peft")
+    import json
+
+    from sb3_qmix.planners.llm import PLANNER_CONFIG_FILE, tiny_random_llm
+
+    model, tokenizer = tiny_random_llm()
+    model.save_pretrained(tmp_path / "tiny")
+    tokenizer.save_pretrained(tmp_path / "tiny")
+    data = tmp_path / "alloc.jsonl"
+    assert main(["collect", "-o", str(data), "--mode", "allocate", "--n-samples", "8", "--no-progress"]) == 0
+    assert json.loads(data.read_text().splitlines()[0])["mode"] == "allocate"
+    out = tmp_path / "lora"
+    code = main([
+        "finetune", str(data), "-o", str(out), "--base-model", str(tmp_path / "tiny"), "--max-steps", "1",
+        "--batch-size", "4", "--eval-fraction", "0", "--no-progress", "--threads", "1",
+    ])  # fmt: skip
+    assert code == 0 and json.loads((out / PLANNER_CONFIG_FILE).read_text())["mode"] == "allocate"

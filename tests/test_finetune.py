@@ -101,7 +101,10 @@ def test_finetune_saves_an_adapter_that_changes_the_planner(astar_dataset: Path,
     assert np.isfinite(result.train_loss) and result.eval_loss is not None and result.eval_accuracy is not None
     assert (out / "adapter_config.json").exists() and (out / "adapter_model.safetensors").exists()
     config = json.loads((out / PLANNER_CONFIG_FILE).read_text())
-    assert config["base_model"] == "<object>" and config["prompt"]["scale"] == 10.0
+    assert config["base_model"] == "<object>" and config["prompt"]["scale"] == 100.0
+    assert config["mode"] == "actions" and config["prompt_format"] == "pp1"
+    gemma = {"before": "<bos><start_of_turn>user\n", "after": "<end_of_turn>\n<start_of_turn>model\n"}
+    assert config["chat_template"] == gemma
     assert not (out / "trainer").exists()  # no Trainer checkpoints left behind
 
     records = read_dataset(astar_dataset)[:4]
@@ -230,3 +233,18 @@ def test_finetune_with_a_separate_held_out_set(astar_dataset: Path, tiny: tuple,
                               training_args={"warmup_steps": 0.5}, progress=False)  # fmt: skip
     assert result.n_train == 20 and result.n_eval == 10 and result.steps == 1  # the callback stopped it
     assert result.eval_accuracy is not None and np.isfinite(result.train_loss)
+
+
+def test_lora_layers_adapts_only_the_last_layers(astar_dataset: Path, tiny: tuple, tmp_path: Path) -> None:
+    from safetensors.torch import load_file
+
+    from sb3_qmix.finetune import finetune_planner
+
+    model, tokenizer = tiny
+    finetune_planner(astar_dataset, copy.deepcopy(model), tmp_path / "lora", tokenizer=tokenizer, max_steps=1,
+                     batch_size=4, eval_fraction=0.0, lora_layers=1, progress=False)  # fmt: skip
+    names = list(load_file(str(tmp_path / "lora" / "adapter_model.safetensors")))
+    assert names and all(".layers.1." in n for n in names)  # the tiny model has layers 0 and 1
+    with pytest.raises(ValueError, match="lora_layers must be in 1..2"):
+        finetune_planner(astar_dataset, copy.deepcopy(model), tmp_path / "x", tokenizer=tokenizer, max_steps=1,
+                         lora_layers=3, progress=False)  # fmt: skip

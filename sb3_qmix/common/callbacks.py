@@ -292,6 +292,10 @@ class ExpertExplorationCallback(BaseCallback):
         self.logger.record("expert/n_advice", self.n_advice)
         self.logger.record("expert/failures", self.n_failures)
         self.logger.record("expert/planner_seconds", self.planner_seconds)
+        for counter in ("cache_hits", "cache_misses"):  # planners with a persistent answer cache (LLMPlanner(cache=))
+            value = getattr(self.planner, counter, None)
+            if value is not None:
+                self.logger.record(f"expert/{counter}", value)
         if math.isfinite(self.threshold):
             self.logger.record("expert/threshold", self.threshold)
         return True

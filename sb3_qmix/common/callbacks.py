@@ -527,7 +527,7 @@ class ExpertExplorationCallback(BaseCallback):
         if self.expert_margin is None or self.model is None:
             return
         model: Any = self.model
-        remaining = float(model._current_progress_remaining)
+        remaining = float(getattr(model, "_current_progress_remaining", 1.0))
         if callable(self.expert_margin):
             weight = float(self.expert_margin(remaining))
         else:

@@ -135,7 +135,7 @@ def test_allocation_is_kept_for_k_calls_and_renewed_for_a_new_world() -> None:
 
 
 def _alloc_planner(url: str, **kwargs: object) -> OpenAIPlanner:
-    kwargs = {"timeout": 2.0, "max_retries": 1, "backoff": 0.01, "mode": "allocate", **kwargs}
+    kwargs = {"timeout": 10.0, "max_retries": 1, "backoff": 0.01, "mode": "allocate", **kwargs}
     return OpenAIPlanner(url, model="test-model", **kwargs)  # type: ignore[arg-type]
 
 

@@ -29,6 +29,6 @@ class _KillAfterCheckpoint(BaseParallelWrapper):
 
 def simple_spread(N: int = 3, checkpoints: str = "", marker: str = "") -> Any:  # noqa: N803 (mpe2's name)
     """:return: mpe2's simple_spread_v3 with ``N`` agents; it kills its process after the first checkpoint."""
-    from mpe2 import simple_spread_v3
+    from sb3_qmix.envs import make_parallel_env
 
-    return _KillAfterCheckpoint(simple_spread_v3.parallel_env(N=N), checkpoints, marker)
+    return _KillAfterCheckpoint(make_parallel_env("simple_spread_v3", dict(N=N)), checkpoints, marker)  # either mpe2 line

@@ -88,12 +88,10 @@ def test_joint_decoding_is_the_most_likely_allocation() -> None:
 
 
 def test_astar_executes_a_given_allocation() -> None:
-    from mpe2 import simple_spread_v3
-
-    from sb3_qmix.envs import ParallelEnvAdapter
+    from sb3_qmix.envs import ParallelEnvAdapter, make_parallel_env
 
     planner = AStarPlanner()
-    env = ParallelEnvAdapter(simple_spread_v3.parallel_env(N=3, max_cycles=40))
+    env = ParallelEnvAdapter(make_parallel_env("simple_spread_v3", dict(N=3, max_cycles=40)))  # either mpe2 line
     obs, _ = env.reset(seed=1)
     batch = {k: v[None] for k, v in obs.items()}
     view = planner.task.parse(batch["obs"])

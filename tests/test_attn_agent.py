@@ -71,19 +71,23 @@ def test_two_layers_use_the_token_path():
     th.testing.assert_close(net.features(obs)[0], net._token_features(obs))
 
 
-def test_cached_weights_follow_parameter_updates():
-    # Without autograd the folded weights are cached; any in-place write to a parameter (an
-    # optimizer step, a target update, load_state_dict) must invalidate them.
+def test_folded_weights_follow_every_parameter_update():
+    # Writes to a parameter's .data (SB3's polyak_update of the target network) bump no version
+    # counter; a cache keyed on those counters kept the target's initial weights (seen as the
+    # two-step game's AttnPolicy runs settling on 7 instead of 8).
+    from stable_baselines3.common.utils import polyak_update
+
     th.manual_seed(0)
     net = AttnAgent(10, 2, 5, chunk_layout(10))
     other = _perturbed(copy.deepcopy(net))
     obs = th.randn(8, 2, 10)
+    expected = other._token_features(obs) @ other.q_layer.weight.T + other.q_layer.bias
     with th.no_grad():
-        before = net(obs)[0]
-        assert net._fold_cache is not None
-        th.testing.assert_close(net(obs)[0], before)  # the cached weights give the same answer
-        net.load_state_dict(other.state_dict())
-        th.testing.assert_close(net(obs)[0], other._token_features(obs) @ other.q_layer.weight.T + other.q_layer.bias)
+        net(obs)
+        polyak_update(other.parameters(), net.parameters(), 1.0)
+        th.testing.assert_close(net(obs)[0], expected)
+        net.load_state_dict(_perturbed(copy.deepcopy(net)).state_dict())
+        th.testing.assert_close(net(obs)[0], net.q_layer(net._token_features(obs)))
     optimizer = th.optim.SGD(net.parameters(), lr=0.1)
     net(obs)[0].sum().backward()
     optimizer.step()

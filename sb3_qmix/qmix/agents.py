@@ -248,7 +248,6 @@ class AttnAgent(AgentNetwork):
         self.register_buffer("token_to_feature", th.kron(membership.T.contiguous(), th.eye(n_heads)), persistent=False)
         #: compute with :meth:`_folded_features` (one layer only); False: :meth:`_token_features`
         self.fold = n_layers == 1
-        self._fold_cache: tuple[tuple[int, ...], tuple[th.Tensor, ...]] | None = None
 
     @property
     def n_entities(self) -> int:
@@ -315,17 +314,6 @@ class AttnAgent(AgentNetwork):
         att_bias = (block.out(b_v.reshape(E)) + x0).unsqueeze(1)  # (N, 1, E)
         return logit_map, att_map, att_bias
 
-    def _cached_folded_weights(self) -> tuple[th.Tensor, ...]:
-        # Without autograd (acting, the target network) the weights change only when a parameter
-        # is written in place (optimizer step, target update), which bumps its version counter.
-        if th.is_grad_enabled() and any(p.requires_grad for p in self.parameters()):
-            self._fold_cache = None
-            return self._folded_weights()
-        key = tuple(p._version for p in self.parameters()) + tuple(p.data_ptr() for p in self.parameters())
-        if self._fold_cache is None or self._fold_cache[0] != key:
-            self._fold_cache = (key, self._folded_weights())
-        return self._fold_cache[1]
-
     def _folded_features(self, obs: th.Tensor) -> th.Tensor:
         """The one-block encoder with its linear maps folded into the weights: same function, no tokens.
 
@@ -343,7 +331,9 @@ class AttnAgent(AgentNetwork):
         block: EntityAttentionBlock = self.encoder[0]  # type: ignore[assignment]
         B, N, _ = obs.shape
         H, n_aug, n_tokens = block.n_heads, *self.token_membership.shape
-        logit_map, att_map, att_bias = self._cached_folded_weights()
+        # Folded afresh at every call (a few small products): a cache keyed on the parameters' version
+        # counters went stale, because SB3's polyak_update writes the target's .data, which bumps none.
+        logit_map, att_map, att_bias = self._folded_weights()
         # Agent-major rows, so each agent's weights apply as one batched matmul.
         aug = th.cat([obs.transpose(0, 1), obs.new_ones(N, B, n_tokens)], dim=2)  # (N, B, n_aug)
         logits = th.bmm(aug, logit_map).view(N, B, n_tokens, H)

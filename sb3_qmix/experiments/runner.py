@@ -121,19 +121,11 @@ def _write_json(data: Any, path: Path) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
-#: the expert's counters a result.json reports (its adaptive-threshold state stays in the checkpoints)
-EXPERT_COUNTERS = (
-    "n_steps",
-    "n_queries",
-    "n_gated_queries",
-    "n_warmup_queries",
-    "n_jump_start_queries",
-    "n_advice",
-    "n_expert_steps",
-    "n_plans",
-    "n_failures",
-    "planner_seconds",
-)
+def _expert_counters() -> tuple[str, ...]:
+    """The expert's counters a result.json reports (its adaptive-threshold state stays in the checkpoints)."""
+    from sb3_qmix.common.callbacks import ExpertExplorationCallback
+
+    return (*ExpertExplorationCallback.COUNTERS, "planner_seconds")
 
 
 def train_run(job: RunJob) -> RunOutcome:
@@ -255,7 +247,7 @@ def _train(job: RunJob) -> dict[str, Any]:
         "wall_time": final_state["wall_time"],
         "train_time": final_state["train_time"],
         "query_rate": float(expert.query_rate) if expert is not None else None,
-        **{key: final_state["expert"][key] for key in EXPERT_COUNTERS if key in final_state["expert"]},
+        **{key: final_state["expert"][key] for key in _expert_counters() if key in final_state["expert"]},
         "resumed_from": resumed_from,
         "sb3_qmix": __version__,
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),

@@ -205,7 +205,73 @@ def clip_grad_norm_per_member_(parameters: list[nn.Parameter], max_norm: float) 
     return norms
 
 
-class MixerEnsemble(nn.Module):
+class BootstrapEnsemble(nn.Module):
+    """What the bootstrapped ensembles share: their own seeded generators, per-member episode draws
+    and the members' TD step (:class:`MixerEnsemble`, :class:`~sb3_qmix.qmix.heads.HeadEnsemble`).
+
+    :param n_members: ensemble size ``K``.
+    :param batch_size: episodes each member trains on per gradient step (``None``: all, weighted).
+    :param seed: seed of the members' initialisation and episode draws (``None``: drawn from
+        torch's global generator).
+    """
+
+    optimizer: th.optim.Optimizer
+
+    def __init__(self, n_members: int, batch_size: int | None, seed: int | None) -> None:
+        super().__init__()
+        if batch_size is not None and batch_size < 1:
+            raise ValueError(f"ensemble batch_size must be >= 1 or None, got {batch_size}.")
+        self.n_members = n_members
+        self.batch_size = batch_size
+        self.seed = int(th.randint(2**62, ()).item()) if seed is None else int(seed)
+        self._generators: dict[th.device, th.Generator] = {}
+
+    def _generator(self, device: th.device) -> th.Generator:
+        if device not in self._generators:
+            self._generators[device] = th.Generator(device=device).manual_seed(self.seed)
+        return self._generators[device]
+
+    def sample_episodes(self, weights: th.Tensor) -> th.Tensor | None:
+        """Each member's episodes for this step: a resample of the minibatch by its bootstrap weights.
+
+        Drawing ``batch_size`` episodes with probability proportional to member ``k``'s weights (with
+        replacement) gives, in expectation, the gradient of its weighted loss over the whole minibatch.
+
+        :param weights: ``(B, K)`` bootstrap weights of the minibatch episodes.
+        :return: ``(K, batch_size)`` episode indices, or ``None`` to use all episodes, weighted.
+        """
+        if self.batch_size is None:
+            return None
+        # The small floor keeps a member whose weights are all zero in this batch on uniform draws.
+        return th.multinomial(weights.T + 1e-6, self.batch_size, replacement=True, generator=self._generator(weights.device))
+
+    def _td_step(
+        self,
+        q_tot: th.Tensor,
+        targets: th.Tensor,
+        filled: th.Tensor,
+        weights: th.Tensor | None,
+        max_grad_norm: float | None,
+        parameters: list[nn.Parameter],
+    ) -> float:
+        """One optimizer step on the members' squared TD errors, ``(K, b, T)`` each.
+
+        :return: the mean member loss.
+        """
+        mask = filled if weights is None else weights.unsqueeze(-1) * filled
+        # Divided by the filled steps, not the weight sum: Poisson(1) weights have mean 1, so the
+        # loss keeps the main mixer's scale, and a member that drew all zeros just skips the batch.
+        n_filled = filled.flatten(1).sum(1).clamp(min=1.0)  # (K,)
+        losses = ((q_tot - targets).pow(2) * mask).flatten(1).sum(1) / n_filled  # (K,)
+        self.optimizer.zero_grad()
+        losses.sum().backward()  # members share no parameters: the sum trains each on its own loss
+        if max_grad_norm is not None:
+            clip_grad_norm_per_member_(parameters, max_grad_norm)
+        self.optimizer.step()
+        return float(losses.mean().item())
+
+
+class MixerEnsemble(BootstrapEnsemble):
     """``K`` bootstrapped QMIX mixers with target copies and an optimizer of their own.
 
     :param n_members: ensemble size ``K`` (>= 2 to measure disagreement).
@@ -238,13 +304,7 @@ class MixerEnsemble(nn.Module):
         batch_size: int | None = None,
         seed: int | None = None,
     ) -> None:
-        super().__init__()
-        if batch_size is not None and batch_size < 1:
-            raise ValueError(f"ensemble batch_size must be >= 1 or None, got {batch_size}.")
-        self.n_members = n_members
-        self.batch_size = batch_size
-        self.seed = int(th.randint(2**62, ()).item()) if seed is None else int(seed)
-        self._generators: dict[th.device, th.Generator] = {}
+        super().__init__(n_members, batch_size, seed)
         cpu = self._generator(th.device("cpu"))
         self.members = StackedQMixer(n_members, n_agents, state_dim, embed_dim, hypernet_dim, generator=cpu)
         self.target = StackedQMixer(n_members, n_agents, state_dim, embed_dim, hypernet_dim, generator=cpu)
@@ -254,11 +314,6 @@ class MixerEnsemble(nn.Module):
         if optimizer_class in (th.optim.Adam, th.optim.AdamW):
             optimizer_kwargs.setdefault("fused", True)  # one kernel for the whole (K, P) tensor: ~40% faster on CPU
         self.optimizer = optimizer_class(self.members.parameters(), lr=lr, **optimizer_kwargs)  # type: ignore[call-arg]
-
-    def _generator(self, device: th.device) -> th.Generator:
-        if device not in self._generators:
-            self._generators[device] = th.Generator(device=device).manual_seed(self.seed)
-        return self._generators[device]
 
     def forward(self, agent_qs: th.Tensor, state: th.Tensor) -> th.Tensor:
         """:return: ``(K, ...)`` team values of the online members for ``(..., n_agents)`` utilities."""
@@ -276,20 +331,6 @@ class MixerEnsemble(nn.Module):
     def update_target(self, tau: float) -> None:
         """Polyak-update the target members (``tau=1``: hard copy)."""
         polyak_update(self.members.parameters(), self.target.parameters(), tau)
-
-    def sample_episodes(self, weights: th.Tensor) -> th.Tensor | None:
-        """Each member's episodes for this step: a resample of the minibatch by its bootstrap weights.
-
-        Drawing ``batch_size`` episodes with probability proportional to member ``k``'s weights (with
-        replacement) gives, in expectation, the gradient of its weighted loss over the whole minibatch.
-
-        :param weights: ``(B, K)`` bootstrap weights of the minibatch episodes.
-        :return: ``(K, batch_size)`` episode indices, or ``None`` to use all episodes, weighted.
-        """
-        if self.batch_size is None:
-            return None
-        # The small floor keeps a member whose weights are all zero in this batch on uniform draws.
-        return th.multinomial(weights.T + 1e-6, self.batch_size, replacement=True, generator=self._generator(weights.device))
 
     def train_step(
         self,
@@ -318,14 +359,4 @@ class MixerEnsemble(nn.Module):
         with th.no_grad():
             targets = td_targets(self.target.forward_members(q_next, states[:, :, 1:]))  # (K, b, T)
         q_tot = self.members.forward_members(q_taken, states[:, :, :-1])  # (K, b, T)
-        mask = filled if weights is None else weights.unsqueeze(-1) * filled
-        # Divided by the filled steps, not the weight sum: Poisson(1) weights have mean 1, so the
-        # loss keeps the main mixer's scale, and a member that drew all zeros just skips the batch.
-        n_filled = filled.flatten(1).sum(1).clamp(min=1.0)  # (K,)
-        losses = ((q_tot - targets).pow(2) * mask).flatten(1).sum(1) / n_filled  # (K,)
-        self.optimizer.zero_grad()
-        losses.sum().backward()  # members share no parameters: the sum trains each on its own loss
-        if max_grad_norm is not None:
-            clip_grad_norm_per_member_([self.members.flat], max_grad_norm)
-        self.optimizer.step()
-        return float(losses.mean().item())
+        return self._td_step(q_tot, targets, filled, weights, max_grad_norm, [self.members.flat])

@@ -24,7 +24,7 @@ import torch as th
 from stable_baselines3.common.utils import polyak_update
 from torch import nn
 
-from sb3_qmix.qmix.ensemble import StackedQMixer, clip_grad_norm_per_member_
+from sb3_qmix.qmix.ensemble import BootstrapEnsemble, StackedQMixer
 
 
 class StackedQHeads(nn.Module):
@@ -52,11 +52,12 @@ class StackedQHeads(nn.Module):
         return out.view(K, *lead, -1)
 
 
-class HeadEnsemble(nn.Module):
+class HeadEnsemble(BootstrapEnsemble):
     """``K`` bootstrapped (Q head, QMIX mixer) pairs with target copies and an optimizer of their own.
 
-    The interface mirrors :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble` (``n_members``,
-    ``batch_size``, ``optimizer``, :meth:`update_target`, :meth:`sample_episodes`), with
+    The interface mirrors :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble` (both are
+    :class:`~sb3_qmix.qmix.ensemble.BootstrapEnsemble`: ``n_members``, ``batch_size``,
+    ``optimizer``, :meth:`sample_episodes`; and :meth:`update_target`), with
     :meth:`std` and :meth:`train_step` taking agent features instead of utilities.
 
     :param n_members: ensemble size ``K`` (>= 2 to measure disagreement).
@@ -88,12 +89,7 @@ class HeadEnsemble(nn.Module):
         batch_size: int | None = None,
         seed: int | None = None,
     ) -> None:
-        super().__init__()
-        if batch_size is not None and batch_size < 1:
-            raise ValueError(f"ensemble batch_size must be >= 1 or None, got {batch_size}.")
-        self.n_members, self.batch_size = n_members, batch_size
-        self.seed = int(th.randint(2**62, ()).item()) if seed is None else int(seed)
-        self._generators: dict[th.device, th.Generator] = {}
+        super().__init__(n_members, batch_size, seed)
         cpu = self._generator(th.device("cpu"))
         self.heads = StackedQHeads(n_members, n_features, n_actions, generator=cpu)
         self.mixers = StackedQMixer(n_members, n_agents, state_dim, embed_dim, hypernet_dim, generator=cpu)
@@ -107,11 +103,6 @@ class HeadEnsemble(nn.Module):
         if optimizer_class in (th.optim.Adam, th.optim.AdamW):
             optimizer_kwargs.setdefault("foreach", True)
         self.optimizer = optimizer_class(self.online_parameters(), lr=lr, **optimizer_kwargs)  # type: ignore[call-arg]
-
-    def _generator(self, device: th.device) -> th.Generator:
-        if device not in self._generators:
-            self._generators[device] = th.Generator(device=device).manual_seed(self.seed)
-        return self._generators[device]
 
     def online_parameters(self) -> list[nn.Parameter]:
         """Trained parameters, each with the member axis first."""
@@ -135,16 +126,6 @@ class HeadEnsemble(nn.Module):
         online = [*self.heads.parameters(), *self.mixers.parameters()]
         target = [*self.target_heads.parameters(), *self.target_mixers.parameters()]
         polyak_update(online, target, tau)
-
-    def sample_episodes(self, weights: th.Tensor) -> th.Tensor | None:
-        """Each member's episodes: ``batch_size`` draws in proportion to its bootstrap weights.
-
-        :param weights: ``(B, K)`` bootstrap weights of the minibatch episodes.
-        :return: ``(K, batch_size)`` episode indices, or ``None`` to use all episodes, weighted.
-        """
-        if self.batch_size is None:
-            return None
-        return th.multinomial(weights.T + 1e-6, self.batch_size, replacement=True, generator=self._generator(weights.device))
 
     def train_step(
         self,
@@ -178,12 +159,4 @@ class HeadEnsemble(nn.Module):
             targets = td_targets(self.target_mixers.forward_members(q_next, states[:, :, 1:]))  # (K, b, T)
         q_taken = q[:, :, :-1].gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # (K, b, T, N)
         q_tot = self.mixers.forward_members(q_taken, states[:, :, :-1])  # (K, b, T)
-        mask = filled if weights is None else weights.unsqueeze(-1) * filled
-        n_filled = filled.flatten(1).sum(1).clamp(min=1.0)  # (K,)
-        losses = ((q_tot - targets).pow(2) * mask).flatten(1).sum(1) / n_filled  # (K,)
-        self.optimizer.zero_grad()
-        losses.sum().backward()  # members share no parameters: the sum trains each on its own loss
-        if max_grad_norm is not None:
-            clip_grad_norm_per_member_(self.online_parameters(), max_grad_norm)
-        self.optimizer.step()
-        return float(losses.mean().item())
+        return self._td_step(q_tot, targets, filled, weights, max_grad_norm, self.online_parameters())

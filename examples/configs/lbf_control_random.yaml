@@ -1,4 +1,4 @@
-# Control for lbf_qmix_expert: the same uncertainty-gated budget handed to a uniformly random planner.
+# Control for lbf_qmix_expert: the same recipe and budget handed to a uniformly random planner.
 base: lbf_qmix_expert.yaml
 name: lbf_control_random
 description: lbf_qmix_expert's expert budget with a uniformly random planner

@@ -1,15 +1,10 @@
 # rware_qmix + the RWARE grid expert (sb3_qmix.planners.RwarePlanner: Hungarian shelf allocation,
-# space-time A* under RWARE's moves) through ExpertExplorationCallback, every argument spelled out.
+# space-time A* under RWARE's moves) through ExpertExplorationCallback at its defaults: the
+# recipe of docs/guide/expert.md (an expert-played warm-up, the DQfD margin, a quarter of each
+# minibatch from the expert's episodes, the uncertainty gate at 20% of steps).
 base: rware_qmix.yaml
 name: rware_qmix_expert
-description: rware_qmix with the RWARE expert acting where the 5-mixer ensemble is most uncertain (~20% of steps)
+description: rware_qmix with the RWARE expert, the callback's default recipe (5-mixer ensemble)
 algorithm: {gamma: 0.99, ensemble_size: 5}
 expert:
   planner: rware
-  uncertainty_threshold: adaptive
-  target_query_rate: 0.2
-  max_query_fraction: 0.3
-  warmup_steps: null
-  plan_horizon: 1
-  expert_margin: 1.0
-  expert_margin_gap: 0.8

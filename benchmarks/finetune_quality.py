@@ -39,6 +39,8 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
+from common import team_returns  # noqa: E402
+
 
 def load_avg() -> list[float]:
     """:return: the 1, 5 and 15 minute load averages"""
@@ -153,36 +155,6 @@ class _TaskWithParse:
 
     def __getattr__(self, name: str) -> Any:
         return getattr(self._task, name)
-
-
-def team_returns(planner: Any, episodes: int, n_agents: int, seed: int, rng_seed: int = 0) -> dict[str, float]:
-    """Team return of ``planner`` (None: uniform random) driving ``episodes`` envs stepped together.
-
-    Episode ``k`` is the mpe2 env reset with seed ``seed + k``; every policy plays the same episodes.
-    """
-    from sb3_qmix.envs.mpe2_versions import mpe2_module
-
-    simple_spread = mpe2_module("simple_spread")
-
-    envs = [simple_spread.parallel_env(N=n_agents, max_cycles=25, local_ratio=0.5) for _ in range(episodes)]
-    obs = [env.reset(seed=seed + k)[0] for k, env in enumerate(envs)]
-    agents = envs[0].possible_agents
-    rng = np.random.default_rng(rng_seed)
-    returns = np.zeros(episodes)
-    start, steps = time.perf_counter(), 0
-    while envs[0].agents:
-        batch = np.stack([np.stack([o[a] for a in agents]) for o in obs])  # (episodes, N, obs_dim)
-        actions = rng.integers(0, 5, batch.shape[:2]) if planner is None else planner.predict({"obs": batch})[0]
-        for k, env in enumerate(envs):
-            obs[k], rewards, _, _, _ = env.step({a: int(actions[k, i]) for i, a in enumerate(agents)})
-            returns[k] += sum(rewards.values())
-        steps += 1
-    return {
-        "mean": float(returns.mean()),
-        "std": float(returns.std()),
-        "episodes": episodes,
-        "seconds_per_step": round((time.perf_counter() - start) / steps, 3),
-    }
 
 
 def allocation_records_obs(records: list[dict[str, Any]]) -> np.ndarray:

@@ -59,6 +59,13 @@ def test_defaults_the_review_found_missing_are_shown():
         assert shown in " ".join(parsers[command].format_help().split()), (command, shown)
 
 
+def test_eval_expert_choices_are_the_planner_registry():
+    from sb3_qmix.experiments.settings import PLANNERS
+
+    action = next(a for a in _subparsers()["eval"]._actions if "--expert" in a.option_strings)
+    assert list(action.choices) == list(PLANNERS) and {"lbf", "rware"} <= set(action.choices)
+
+
 def test_top_level_help_and_no_command(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--help"])

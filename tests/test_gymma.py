@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import warnings
 
 import gymnasium as gym
@@ -224,3 +225,149 @@ def test_env_ignoring_reset_seed_is_detected():
         warnings.simplefilter("error")
         honest.reset(seed=0)
     assert honest.ignores_seed is False
+
+
+# ---------------------------------------------------------------------------- eval GIFs with the grid experts
+
+RED = (220, 30, 30)  # sb3_qmix.experiments.rendering.EXPERT_COLOUR
+
+
+@pytest.fixture(scope="module")
+def rgb_rendering():
+    """Skip when this machine cannot draw RWARE / LBF frames (no display and no EGL) or write GIFs."""
+    pytest.importorskip("PIL")
+    env = make_gymma(LBF, render_mode="rgb_array")
+    env.reset(seed=0)
+    try:
+        frame = env.render()
+    except RuntimeError as exc:
+        pytest.skip(f"no rgb_array rendering here: {exc}")
+    finally:
+        env.close()
+    assert isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.std() > 0
+
+
+def _tiny_model(tmp_path_factory, key: str, env_kwargs: dict) -> str:
+    """A QMIX with a 2-mixer ensemble (a non-zero uncertainty) after 200 steps, saved in a folder of its own."""
+    path = tmp_path_factory.mktemp("model") / "model.zip"
+    model = QMIX("MlpPolicy", key, env_kwargs=env_kwargs, learning_starts=100, buffer_size=2000, ensemble_size=2,
+                 policy_kwargs=dict(hidden_dim=8), seed=0)  # fmt: skip
+    model.learn(200)
+    model.save(path)
+    return str(path)
+
+
+@pytest.fixture(scope="module")
+def lbf_model(tmp_path_factory):
+    return _tiny_model(tmp_path_factory, LBF, {})
+
+
+@pytest.fixture(scope="module")
+def rware_run(tmp_path_factory):
+    """A model in a run folder whose config.yaml records the env (as the benchmark runner's do)."""
+    path = _tiny_model(tmp_path_factory, RWARE, {"max_steps": 30})
+    with open(os.path.join(os.path.dirname(path), "config.yaml"), "w") as file:
+        file.write(f"name: tiny\nenv: {RWARE}\nenv_kwargs: {{max_steps: 30}}\npolicy: MlpPolicy\n")
+    return path
+
+
+def _threshold(path: str, key: str, env_kwargs: dict, steps: int) -> float:
+    """Halfway from the median to the top of the uncertainty in the model's own episode: the expert takes some steps.
+
+    (Not the median: the states the expert leads to are new to these tiny models, so from there it would take all.)
+    """
+    model = QMIX.load(path)
+    env = make_ma_vec_env(key, n_envs=1, seed=10_000, env_kwargs=env_kwargs)
+    obs, values = env.reset(), []
+    for _ in range(steps):
+        values.append(float(model.predict_uncertainty(obs)[0]))
+        obs, *_ = env.step(model.predict(obs, deterministic=True)[0])
+    return float(np.median(values) + max(values)) / 2
+
+
+def _check_gif(out: str, gif, key: str, env_kwargs: dict) -> list[int]:
+    """The GIF has the printed frames, the env's own first frame under the caption, red borders on the expert's steps."""
+    from PIL import Image
+
+    from sb3_qmix.experiments.rendering import caption_height
+
+    line = next(line for line in out.splitlines() if line.startswith("wrote "))
+    n_frames = int(line.split(": ")[1].split(" frames")[0])
+    marked = [int(s) for s in line.split("expert steps [")[1].split("]")[0].split(", ")] if "steps [" in line else []
+    assert 0 < len(marked) < n_frames - 1, f"the expert should act at some steps, not all: {line}"
+    env = make_gymma(key, render_mode="rgb_array", **env_kwargs)
+    ParallelEnvAdapter(env).reset(seed=10_000)
+    arena = env.render()  # the first frame, before any action
+    env.close()
+    image = Image.open(gif)
+    assert image.n_frames == n_frames
+    band = caption_height(arena.shape[0])
+    assert image.size == (arena.shape[1], arena.shape[0] + band)
+    first = np.asarray(image.convert("RGB"), dtype=np.int16)[band:]
+    inner = (slice(8, -8), slice(8, -8))  # inside the expert border
+    assert np.abs(first[inner] - arena[inner]).mean() < 4, "the GIF's first frame is the env's (up to GIF colours)"
+    for index in range(n_frames - 1):
+        image.seek(index)
+        corner = image.convert("RGB").getpixel((image.width - 2, image.height - 2))
+        assert (corner == RED) == (index in marked), f"frame {index}: border {corner}, expert steps {marked}"
+    return marked
+
+
+def test_eval_renders_lbf_with_the_lbf_expert_marked(rgb_rendering, lbf_model, tmp_path, capsys):
+    from sb3_qmix.cli import main
+
+    threshold = _threshold(lbf_model, LBF, {}, 50)
+    gif = tmp_path / "lbf.gif"
+    code = main(["eval", lbf_model, "--env", LBF, "--episodes", "1", "--render", str(gif), "--expert", "lbf",
+                 "--threshold", str(threshold)])  # fmt: skip
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert f"episodes of {LBF}" in out and "QMIX + lbf expert above uncertainty" in out
+    assert "percentiles 50/80/90" in out
+    _check_gif(out, gif, LBF, {})
+
+
+def test_eval_renders_rware_from_the_run_config_with_the_rware_expert(rgb_rendering, rware_run, tmp_path, capsys):
+    from sb3_qmix.cli import main
+
+    threshold = _threshold(rware_run, RWARE, {"max_steps": 30}, 30)
+    gif = tmp_path / "rware.gif"
+    code = main(["eval", rware_run, "--episodes", "1", "--render", str(gif), "--render-steps", "20",
+                 "--expert", "rware", "--threshold", str(threshold)])  # fmt: skip  # no --env: config.yaml says
+    out = capsys.readouterr().out
+    assert code == 0, out
+    assert "config.yaml)" in out and f"episodes of {RWARE}" in out
+    assert "wrote " in out and ": 21 frames" in out  # 20 steps of the 30 and the state after them
+    _check_gif(out, gif, RWARE, {"max_steps": 30})
+
+
+def test_eval_without_env_or_run_config_and_with_a_planner_for_another_env(lbf_model, capsys):
+    from sb3_qmix.cli import main
+
+    assert main(["eval", lbf_model]) == 2  # simple_spread_v3, the default, does not fit
+    err = capsys.readouterr().err
+    assert "--env as in training" in err and "no config.yaml next to it" in err
+    for expert, hint in (("rware", "RwarePlanner needs a RwareTask"), ("astar", "grid planner")):
+        assert main(["eval", lbf_model, "--env", LBF, "--expert", expert, "--threshold", "0"]) == 2
+        err = capsys.readouterr().err
+        assert f"--expert {expert} cannot plan for {LBF}" in err and hint in err
+
+
+def test_rgb_array_render_without_egl_says_what_to_install(monkeypatch):
+    env = make_gymma(LBF, render_mode="rgb_array")
+    env.reset(seed=0)
+    # a render that fails inside pyglet, as pyglet does when libEGL is missing
+    where = os.path.join(os.sep, "site-packages", "pyglet", "lib.py")
+    namespace: dict = {}
+    exec(compile("def render(mode):\n    raise ImportError('Library \"EGL\" not found.')\n", where, "exec"), namespace)
+    monkeypatch.setattr(env.env.unwrapped, "render", namespace["render"])
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.raises(RuntimeError, match=r"Library \"EGL\" not found.*apt-get install libegl1.*xvfb-run"):
+        env.render()
+
+    def broken(mode):
+        raise ValueError("a bug of the env's own")
+
+    monkeypatch.setattr(env.env.unwrapped, "render", broken)
+    with pytest.raises(ValueError, match="own"):  # not pyglet's: passed on as it is
+        env.render()

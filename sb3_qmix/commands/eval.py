@@ -7,7 +7,27 @@ import os
 import sys
 from typing import Any
 
-EXPERTS = ("astar", "hungarian", "random", "llm")
+from sb3_qmix.experiments.settings import PLANNERS
+
+DEFAULT_ENV = "simple_spread_v3"
+RUN_CONFIG = "config.yaml"  # the config the benchmark runner keeps next to each run's model.zip
+
+
+def saved_env(model_path: str) -> tuple[str, dict[str, Any], str] | None:
+    """The env a model was trained on, read from the run's ``config.yaml`` next to it.
+
+    A saved QMIX model does not record its env; the benchmark runner's run folders do.
+
+    :param model_path: the model.zip.
+    :return: ``(env name, env kwargs, config path)``, or ``None`` without such a file.
+    """
+    from sb3_qmix.experiments.yaml_io import read_yaml
+
+    path = os.path.join(os.path.dirname(os.path.abspath(model_path)), RUN_CONFIG)
+    data = read_yaml(path) if os.path.isfile(path) else None
+    if not isinstance(data, dict) or not isinstance(data.get("env"), str):
+        return None
+    return data["env"], dict(data.get("env_kwargs") or {}), path
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -22,16 +42,24 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         description="Evaluate MODEL.zip with greedy actions on the real PettingZoo env. With --expert and "
         "--threshold, the expert also chooses the joint action wherever the model's ensemble uncertainty "
         "(model.predict_uncertainty, env reward units) exceeds the threshold, and that is evaluated too. --render "
-        "writes one episode (mpe2's rgb_array frames) as a GIF, the expert's steps marked with a red border.",
+        "writes one episode (rgb_array frames of mpe2, RWARE or LBF) as a GIF, the expert's steps marked with a red "
+        "border.",
     )
     parser.add_argument("model", metavar="MODEL.zip", help="a model saved by `sb3-qmix train` / `benchmark`")
-    parser.add_argument("--env", default="simple_spread_v3", help="mpe2 name, built-in name or package.module:factory")
+    parser.add_argument(
+        "--env", default=None,
+        help=f"mpe2 name, built-in name, package.module:factory or module:gym_id (e.g. rware:rware-tiny-2ag-v2); "
+        f"default: the env and env_kwargs of the {RUN_CONFIG} next to MODEL.zip (benchmark runs), else {DEFAULT_ENV}",
+    )  # fmt: skip
     parser.add_argument("--n-agents", type=int, default=None, help="N for simple_spread (default: the model's)")
     parser.add_argument("--episodes", type=int, default=10, help="evaluation episodes")
     parser.add_argument("--seed", type=int, default=10_000, help="seed of the evaluation env")
     parser.add_argument("--render", default=None, metavar="OUT.gif", help="write one episode as a GIF")
     parser.add_argument("--fps", type=float, default=5.0, help="GIF frames per second")
-    parser.add_argument("--expert", choices=EXPERTS, default=None, help="expert planner standing by")
+    parser.add_argument("--render-steps", type=int, default=None, metavar="N",
+                        help="record at most N steps of the episode (default: all of it)")  # fmt: skip
+    parser.add_argument("--expert", choices=list(PLANNERS), default=None,
+                        help="expert planner standing by, built for the env (lbf and rware for those grid envs)")  # fmt: skip
     parser.add_argument("--threshold", type=float, default=None, help="uncertainty above which the expert acts")
     parser.add_argument("--expert-mode", choices=("actions", "allocate"), default=None,
                         help="llm expert: pick moves (actions) or allocate landmarks that A* reaches (allocate); "
@@ -57,13 +85,14 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"{args.model}: no such file. Fix: give a model.zip saved by `sb3-qmix train` or `benchmark`.")
     if args.expert is not None and args.threshold is None:
         return fail("--expert needs --threshold (the uncertainty above which the expert acts; eval prints the model's).")
-    if args.episodes < 1 or args.fps <= 0:
-        return fail("--episodes must be >= 1 and --fps > 0.")
+    if args.episodes < 1 or args.fps <= 0 or (args.render_steps is not None and args.render_steps < 1):
+        return fail("--episodes and --render-steps must be >= 1 and --fps > 0.")
 
     import numpy as np
     import torch as th
 
     from sb3_qmix.envs import make_ma_vec_env
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
     from sb3_qmix.experiments.build import make_planner
     from sb3_qmix.experiments.config import ExpertSettings
     from sb3_qmix.experiments.evaluation import mean_return
@@ -77,32 +106,50 @@ def run(args: argparse.Namespace) -> int:
         return fail(f"{args.model}: cannot load a QMIX model ({type(exc).__name__}: {exc}).")
     obs_space: Any = model.observation_space  # the adapter's Dict space
     n_agents = int(obs_space["obs"].shape[0])
-    env_kwargs = None
-    if args.env.startswith("simple_spread"):
-        env_kwargs = {"N": args.n_agents or n_agents}
+    saved = saved_env(args.model) if args.env is None else None
+    env_name, env_kwargs = (saved[0], saved[1]) if saved else (args.env or DEFAULT_ENV, {})
+    if saved:
+        print(f"env {env_name}{f' {env_kwargs}' if env_kwargs else ''} (from {saved[2]})")
+    if is_simple_spread(env_name):
+        env_kwargs["N"] = args.n_agents or env_kwargs.get("N", n_agents)
     try:
-        env = make_ma_vec_env(args.env, n_envs=1, seed=args.seed, env_kwargs=env_kwargs)
+        env = make_ma_vec_env(env_name, n_envs=1, seed=args.seed, env_kwargs=env_kwargs)
     except (ValueError, TypeError) as exc:
         return fail(str(exc))
     env_space: Any = env.observation_space
-    if env_space["obs"].shape != obs_space["obs"].shape:
-        return fail(
-            f"the env's observations {env_space['obs'].shape} do not match the model's "
-            f"{obs_space['obs'].shape} (agents, features). Fix: --env / --n-agents as in training."
-        )
-    mean, std = mean_return(model, env, args.episodes)
-    print(f"QMIX: team return {mean:.2f} ± {std:.2f} over {args.episodes} episodes of {args.env}")
-
-    policy = UncertaintyGatedPolicy(model)
-    if args.expert is not None:
-        if model.ensemble is None:
-            print("note: the model has no mixer ensemble (ensemble_size=1), its uncertainty is 0: the expert never acts")
+    for key, what in (("obs", "observations"), ("action_mask", "actions")):
+        if env_space[key].shape != obs_space[key].shape:
+            fix = "--env / --n-agents as in training"
+            if args.env is None and saved is None:  # nothing said which env: the default was a guess
+                fix = (
+                    f"--env as in training ({env_name} is only the default: the model does not record its env and "
+                    f"there is no {RUN_CONFIG} next to it), e.g. --env lbforaging:Foraging-8x8-2p-2f-coop-v3"
+                )
+            env.close()
+            return fail(
+                f"the {env_name} env's {what} {env_space[key].shape} do not match the model's {obs_space[key].shape} "
+                f"(agents, {'features' if key == 'obs' else 'actions'}). Fix: {fix}."
+            )
+    planner = None
+    if args.expert is not None:  # built before any episode, so a planner for another env fails at once
+        llm_kwargs = {k: v for k, v in (("mode", args.expert_mode), ("adapter", args.adapter)) if v is not None}
+        settings = ExpertSettings(args.expert, llm_kwargs if args.expert == "llm" else {})
         try:
-            llm_kwargs = {k: v for k, v in (("mode", args.expert_mode), ("adapter", args.adapter)) if v is not None}
-            planner = make_planner(ExpertSettings(args.expert, llm_kwargs if args.expert == "llm" else {}), seed=args.seed)
+            planner = make_planner(settings, seed=args.seed, env=env)  # the task adapter is the env's
         except ImportError as exc:
             print(f"sb3-qmix eval: error: {exc}", file=sys.stderr)
+            env.close()
             return 1
+        except (TypeError, ValueError) as exc:
+            env.close()
+            return fail(f"--expert {args.expert} cannot plan for {env_name}: {exc}")
+    mean, std = mean_return(model, env, args.episodes)
+    print(f"QMIX: team return {mean:.2f} ± {std:.2f} over {args.episodes} episodes of {env_name}")
+
+    policy = UncertaintyGatedPolicy(model)
+    if planner is not None:
+        if model.ensemble is None:
+            print("note: the model has no mixer ensemble (ensemble_size=1), its uncertainty is 0: the expert never acts")
         policy = UncertaintyGatedPolicy(model, planner, args.threshold)
         env.seed(args.seed)
         mean, std = mean_return(policy, env, args.episodes)
@@ -112,9 +159,12 @@ def run(args: argparse.Namespace) -> int:
         )
     env.close()
     if args.render:
+        steps = {} if args.render_steps is None else {"max_steps": args.render_steps}
         try:
-            recording = record_episode_gif(policy, args.env, args.render, env_kwargs=env_kwargs, seed=args.seed, fps=args.fps)
-        except ImportError as exc:
+            recording = record_episode_gif(
+                policy, env_name, args.render, env_kwargs=env_kwargs, seed=args.seed, fps=args.fps, **steps
+            )
+        except (ImportError, RuntimeError) as exc:  # no Pillow, or no display / EGL to draw with
             print(f"sb3-qmix eval: error: {exc}", file=sys.stderr)
             return 1
         except ValueError as exc:
@@ -125,6 +175,9 @@ def run(args: argparse.Namespace) -> int:
         )
         if recording.uncertainty and model.ensemble is not None:
             u = np.asarray(recording.uncertainty)
-            p90 = np.quantile(u, 0.9)
-            print(f"ensemble uncertainty in that episode: mean {u.mean():.3g}, 90th percentile {p90:.3g}, max {u.max():.3g}")
+            p50, p80, p90 = np.quantile(u, [0.5, 0.8, 0.9])
+            print(
+                f"ensemble uncertainty in that episode: mean {u.mean():.3g}, percentiles 50/80/90 "
+                f"{p50:.3g} / {p80:.3g} / {p90:.3g}, max {u.max():.3g}"
+            )
     return 0

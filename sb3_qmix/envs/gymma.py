@@ -13,6 +13,9 @@ through it (EPyMARL treats it as terminal).
 from __future__ import annotations
 
 import importlib
+import os
+import sys
+import traceback
 from collections.abc import Callable
 from typing import Any
 
@@ -58,6 +61,39 @@ def _lbf_forget_positions(env: Any) -> None:
 
 #: env family -> ``before_reset(env)``, to make ``reset(seed=s)`` depend on ``s`` only
 BEFORE_RESET: dict[str, Callable[[Any], None]] = {"lbforaging": _lbf_forget_positions}
+
+
+def use_headless_pyglet() -> bool:
+    """Switch pyglet to headless (EGL) rendering on a Linux machine without a display.
+
+    RWARE and LBF draw their ``rgb_array`` frames in a pyglet window, which needs an X display;
+    pyglet's headless mode draws the same frames through EGL instead. pyglet picks its backend when
+    ``pyglet.window`` (or ``canvas``, ``gl``) is first imported, so this changes nothing once that
+    happened, and it leaves a machine with a ``DISPLAY`` alone.
+
+    :return: True when headless mode was switched on here.
+    """
+    if not sys.platform.startswith("linux") or os.environ.get("DISPLAY"):
+        return False
+    if any(name in sys.modules for name in ("pyglet.window", "pyglet.canvas", "pyglet.gl")):
+        return False  # the user's own pyglet setup stands
+    try:
+        import pyglet
+    except ImportError:
+        return False  # the env's own import error says what to install
+    pyglet.options["headless"] = True
+    return True
+
+
+def _from_pyglet(exc: BaseException | None) -> bool:
+    """Whether ``exc``, or an exception it was raised from, came out of pyglet (a missing EGL or display)."""
+    seen: set[int] = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if any(f"{os.sep}pyglet{os.sep}" in frame.filename for frame in traceback.extract_tb(exc.__traceback__)):
+            return True
+        exc = exc.__cause__ or exc.__context__
+    return False
 
 
 def _layers(env: Any) -> list[Any]:
@@ -216,13 +252,33 @@ class GymmaParallelEnv(ParallelEnv):
         return out
 
     def render(self) -> Any:
-        """Render through the env; RWARE and LBF take the mode as an argument."""
+        """Render through the env; RWARE and LBF take the mode as an argument.
+
+        For ``render_mode="rgb_array"`` pyglet is switched to headless rendering when there is no
+        display (:func:`use_headless_pyglet`).
+
+        :raises RuntimeError: when pyglet cannot draw (no display and no EGL), saying what to install.
+        """
         unwrapped = self.env.unwrapped
         if self.render_mode == "rgb_array":
+            use_headless_pyglet()
             try:
                 return unwrapped.render(mode="rgb_array")
             except TypeError:
                 pass
+            except Exception as exc:
+                if not _from_pyglet(exc):
+                    raise
+                if os.environ.get("DISPLAY"):
+                    where = f"the display {os.environ['DISPLAY']}"
+                    fix = "check DISPLAY, or unset it to render headless through EGL"
+                else:
+                    where, fix = "EGL (there is no DISPLAY, so pyglet renders headless)", "install EGL"
+                raise RuntimeError(
+                    f"{self.metadata.get('gym_id') or self.family} cannot draw rgb_array frames through {where}: "
+                    f"{type(exc).__name__}: {exc}. Fix: {fix} (Debian/Ubuntu: apt-get install libegl1), or run under a "
+                    "virtual display (apt-get install xvfb; xvfb-run -a ...)."
+                ) from exc
         return self.env.render()
 
     def close(self) -> None:

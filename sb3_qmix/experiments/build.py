@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 from typing import Any
 
@@ -73,12 +74,17 @@ def check_expert_files(config: ExperimentConfig) -> None:
         )
 
 
-def make_planner(expert: ExpertSettings, seed: int | None = None) -> Any:
+def make_planner(expert: ExpertSettings, seed: int | None = None, env: Any = None) -> Any:
     """Build the expert's planner.
 
     :param expert: the expert settings.
     :param seed: seed of a ``random`` planner without its own ``seed``.
+    :param env: the env the planner will act in (``None``: the planner's default task). A planner
+        class with a ``task`` argument gets it there unless ``planner_kwargs`` names a task, so the
+        task adapter is looked up from the env and a planner made for another env fails here.
     :return: the planner.
+    :raises TypeError: when the planner does not fit ``env`` (e.g. ``lbf`` for RWARE).
+    :raises ValueError: when no task adapter is registered for ``env``.
     """
     module, cls_name = PLANNERS[expert.planner]
     kwargs = dict(expert.planner_kwargs)
@@ -88,6 +94,8 @@ def make_planner(expert: ExpertSettings, seed: int | None = None) -> Any:
         kwargs["bounds"] = tuple(kwargs["bounds"])
     try:
         cls = getattr(importlib.import_module(module), cls_name)
+        if env is not None and "task" in inspect.signature(cls).parameters:
+            kwargs.setdefault("task", env)
         return cls(**kwargs)
     except ImportError as exc:
         extra = "llm" if expert.planner == "llm" else "all"

@@ -14,7 +14,7 @@ An experiment config describes one training run (in the rl-baselines3-zoo spirit
     algorithm:                     # keyword arguments of sb3_qmix.QMIX
       ensemble_size: 5
     expert:                        # optional: an ExpertExplorationCallback
-      planner: astar               # astar | hungarian | random | llm | openai
+      planner: astar               # astar | hungarian | random | llm | openai | rware | lbf
       planner_kwargs: {}           # keyword arguments of the planner class
       target_query_rate: 0.1       # ... and of ExpertExplorationCallback
     eval: {freq: 5000, episodes: 20, final_episodes: 100, seed: 10000}

@@ -4,9 +4,11 @@
 uncertainty (``model.predict_uncertainty``) exceeds a fixed threshold: there the expert planner
 chooses the joint action, as :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` does
 while training. :func:`record_episode_gif` plays one episode of the PettingZoo env built with
-``render_mode="rgb_array"`` and writes its frames to a GIF with Pillow, each under a caption band
-(step, return, and the uncertainty when the model has an ensemble) that leaves the arena uncovered,
-marking (red border and label) the frames whose action came from the expert.
+``render_mode="rgb_array"`` (mpe2's envs, and RWARE and LBF through
+:class:`~sb3_qmix.envs.gymma.GymmaParallelEnv`) and writes its frames to a GIF with Pillow, each
+under a caption band (step, return, and the uncertainty when the model has an ensemble) that
+leaves the arena uncovered, marking (red border and label) the frames whose action came from the
+expert.
 """
 
 from __future__ import annotations
@@ -132,13 +134,18 @@ def record_episode_gif(
 
     :param policy: an object with ``predict(observation, state, episode_start, deterministic)``
         (a QMIX model, or an :class:`UncertaintyGatedPolicy` to mark the expert's steps).
-    :param env: env name (its PettingZoo env must support ``render_mode="rgb_array"``, as mpe2's do).
+    :param env: env name (its PettingZoo env must support ``render_mode="rgb_array"``, as mpe2's, RWARE's
+        and LBF's do; ``"rware:rware-tiny-2ag-v2"`` style names for the latter).
     :param path: the GIF file.
     :param env_kwargs: env keyword arguments (``render_mode`` is set here).
     :param seed: the episode's reset seed.
     :param fps: frames per second of the GIF.
-    :param max_steps: stop after this many steps if the episode has not ended.
+    :param max_steps: stop after this many steps if the episode has not ended (e.g. the first 100 of
+        RWARE's 500, for a smaller GIF).
     :return: the recording's summary.
+    :raises ValueError: when the env cannot render RGB frames.
+    :raises RuntimeError: when RWARE / LBF find no display and no EGL to draw with (see
+        :meth:`~sb3_qmix.envs.gymma.GymmaParallelEnv.render`).
     """
     from sb3_qmix.envs.adapter import ParallelEnvAdapter
     from sb3_qmix.envs.make import make_parallel_env
@@ -152,7 +159,8 @@ def record_episode_gif(
         adapter = ParallelEnvAdapter(make_parallel_env(env, kwargs))
     except TypeError as exc:
         raise ValueError(
-            f"{env!r} cannot render frames (render_mode='rgb_array'): {exc}. Fix: --render needs an mpe2 env."
+            f"{env!r} cannot render frames (render_mode='rgb_array'): {exc}. Fix: --render needs an env that "
+            "draws RGB frames (mpe2, RWARE, LBF)."
         ) from exc
     gated = isinstance(policy, UncertaintyGatedPolicy)
     # Without an ensemble the uncertainty is 0 by definition: say nothing rather than "uncertainty 0".
@@ -160,11 +168,14 @@ def record_episode_gif(
     obs, _ = adapter.reset(seed=seed)
     state, start = None, True
     images, expert_steps, uncertainties = [], [], []
-    total = 0.0
+    total, ended = 0.0, False
     for t in range(max_steps):
         frame = adapter.render()
         if not isinstance(frame, np.ndarray):
-            raise ValueError(f"{env!r} rendered {type(frame).__name__}, not an RGB array. Fix: --render needs an mpe2 env.")
+            raise ValueError(
+                f"{env!r} rendered {type(frame).__name__}, not an RGB array. Fix: --render needs an env that draws RGB "
+                "frames (mpe2, RWARE, LBF)."
+            )
         batch = {k: np.asarray(v)[None] for k, v in obs.items()}
         actions, state = policy.predict(batch, state, np.array([start]), deterministic=True)
         start = False
@@ -180,8 +191,10 @@ def record_episode_gif(
         obs, reward, terminated, truncated, _ = adapter.step(np.asarray(actions)[0])
         total += float(reward)
         if terminated or truncated:
+            ended = True
             break
-    images.append(_annotate(adapter.render(), f"end   return {total:.1f}", False))
+    last = "end" if ended else f"stopped after {max_steps} steps"
+    images.append(_annotate(adapter.render(), f"{last}   return {total:.1f}", False))
     adapter.close()
     images[0].save(path, save_all=True, append_images=images[1:], duration=int(round(1000 / fps)), loop=0, optimize=False)
     return EpisodeRecording(str(path), len(images), total, expert_steps, uncertainties)

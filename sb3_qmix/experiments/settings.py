@@ -59,7 +59,7 @@ class CheckpointSettings:
 class ExpertSettings:
     """An expert planner and the :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` around it.
 
-    :param planner: one of ``PLANNERS`` (``astar``, ``hungarian``, ``random``, ``llm``, ``openai``).
+    :param planner: one of ``PLANNERS`` (``astar``, ``hungarian``, ``random``, ``llm``, ``openai``, ``rware``, ``lbf``).
     :param planner_kwargs: keyword arguments of the planner class (for ``llm``: ``model``, ``adapter``, ...).
     :param callback_kwargs: keyword arguments of ``ExpertExplorationCallback``.
     """

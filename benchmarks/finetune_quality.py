@@ -165,20 +165,57 @@ def allocation_records_obs(records: list[dict[str, Any]]) -> np.ndarray:
 def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: int = 25) -> dict[str, Any]:
     """Agreement of ``allocate(obs) -> (n, n_agents)`` with the records' optimal (Hungarian) allocations.
 
-    :return: per-agent agreement, per-state agreement (the whole allocation right) and the time taken
+    :return: per-agent agreement, per-state agreement (the whole allocation right), the latter
+        split into conflict states (:func:`nearest_conflicts`) and the others, and the time taken
     """
     start, chosen_all = time.perf_counter(), []
     for begin in range(0, len(records), batch):
         chosen_all.append(np.asarray(allocate(allocation_records_obs(records[begin : begin + batch]))))
     chosen = np.concatenate(chosen_all)
     optimal = np.array([r["allocation"] for r in records])
+    right, conflict = (chosen == optimal).all(axis=1), nearest_conflicts(records)
     return {
         "agreement": float((chosen == optimal).mean()),
-        "state_agreement": float((chosen == optimal).all(axis=1).mean()),
+        "state_agreement": float(right.mean()),
+        "state_agreement_on_conflicts": float(right[conflict].mean()) if conflict.any() else None,
+        "state_agreement_elsewhere": float(right[~conflict].mean()) if (~conflict).any() else None,
         "n_states": len(records),
         "valid": float(np.mean([len(set(row)) == len(row) for row in chosen.tolist()])),
         "seconds": round(time.perf_counter() - start, 1),
     }
+
+
+def nearest_conflicts(records: list[dict[str, Any]]) -> np.ndarray:
+    """Which records are conflict states: two agents' nearest landmarks coincide.
+
+    Elsewhere every agent's nearest landmark is the optimal allocation, which a ranked prompt
+    states outright; the conflicts are what the model must learn to resolve.
+
+    :return: bool, shape (n_records,)
+    """
+    from sb3_qmix.planners.allocation import AllocationPrompt
+    from sb3_qmix.planners.tasks import get_task
+
+    view, prompt = get_task("simple_spread").parse(allocation_records_obs(records)), AllocationPrompt()
+    nearest = np.stack([prompt.costs(view, e).argmin(-1) for e in range(view.n_envs)])
+    return np.array([len(set(row)) < len(row) for row in nearest.tolist()])
+
+
+def with_conflict_share(records: list[dict[str, Any]], share: float, seed: int) -> list[dict[str, Any]]:
+    """The records shuffled so that every prefix holds about ``share`` conflict states, while they last."""
+    conflict = nearest_conflicts(records)
+    rng = np.random.default_rng(seed)
+    hard = [records[i] for i in rng.permutation(np.flatnonzero(conflict))]
+    easy = [records[i] for i in rng.permutation(np.flatnonzero(~conflict))]
+    out: list[dict[str, Any]] = []
+    n_hard = 0
+    while hard or easy:
+        if hard and (not easy or n_hard < share * (len(out) + 1)):
+            out.append(hard.pop())
+            n_hard += 1
+        else:
+            out.append(easy.pop())
+    return out
 
 
 def allocation_references(seed: int) -> dict[str, Any]:
@@ -231,11 +268,21 @@ def allocation_main(args: argparse.Namespace) -> None:
                                           seed=args.heldout_seed, mode="allocate", explore=args.explore,
                                           env_kwargs=env_kwargs, progress=False)  # fmt: skip
     train, heldout = read_dataset(train_path), read_dataset(heldout_path)
+    summary["conflict_share"] = {
+        "train": float(nearest_conflicts(train).mean()),
+        "heldout": float(nearest_conflicts(heldout).mean()),
+    }
+    if args.conflict_share is not None:
+        train = with_conflict_share(train, args.conflict_share, args.seed)
+        summary["conflict_share"]["train_used"] = [float(nearest_conflicts(train[:n]).mean()) for n in sweep]
+    print(f"  conflict states (two agents' nearest landmarks coincide): {summary['conflict_share']}", flush=True)
     summary["agreement"] = {name: allocation_agreement(fn, heldout) for name, fn in allocation_references(args.seed).items()}
 
     def report(name: str) -> None:
         v = summary["agreement"][name]
-        print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f}", flush=True)
+        print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
+              f"(conflict states {v['state_agreement_on_conflicts']:.3f}, others {v['state_agreement_elsewhere']:.3f})",
+              flush=True)  # fmt: skip
 
     for name in list(summary["agreement"]):
         report(name)
@@ -301,6 +348,9 @@ def main() -> None:
                         help="actions: imitate A*'s moves; allocate: learn the optimal allocation, A* executes it")
     parser.add_argument("--sweep", default="250,500,1000,2000",
                         help="allocation mode: training sample counts, each fine-tuned from the base model")  # fmt: skip
+    parser.add_argument("--conflict-share", type=float, default=None,
+                        help="allocate mode: share of conflict states (two agents' nearest landmarks coincide) in "
+                        "each training set, drawn from the collected pool; default: as collected (about 25%%)")
     parser.add_argument("--n-samples", type=int, default=1800, help="A* training records (the target allows 2000)")
     parser.add_argument("--n-heldout", type=int, default=300, help="held-out A* records, from other seeds")
     parser.add_argument("--episodes", type=int, default=20, help="env episodes per policy for the team return")

@@ -261,7 +261,7 @@ def allocation_main(args: argparse.Namespace) -> None:
     }
     print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
     env_kwargs = {"N": args.n_agents}
-    train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep), path=out / "train.jsonl",
+    train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep + [args.pool or 0]), path=out / "train.jsonl",
                                         seed=args.seed, mode="allocate", explore=args.explore, env_kwargs=env_kwargs,
                                         progress=False)  # fmt: skip
     heldout_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_heldout, path=out / "heldout.jsonl",
@@ -351,6 +351,9 @@ def main() -> None:
     parser.add_argument("--conflict-share", type=float, default=None,
                         help="allocate mode: share of conflict states (two agents' nearest landmarks coincide) in "
                         "each training set, drawn from the collected pool; default: as collected (about 25%%)")
+    parser.add_argument("--pool", type=int, default=None,
+                        help="allocate mode: training records collected (default: the largest --sweep count); "
+                        "--conflict-share draws its sets from them")
     parser.add_argument("--n-samples", type=int, default=1800, help="A* training records (the target allows 2000)")
     parser.add_argument("--n-heldout", type=int, default=300, help="held-out A* records, from other seeds")
     parser.add_argument("--episodes", type=int, default=20, help="env episodes per policy for the team return")

@@ -251,7 +251,7 @@ def allocation_main(args: argparse.Namespace) -> None:
     torch.set_num_threads(args.threads)
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    command = "nice -n 10 python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
+    command = "python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
     sweep = sorted(int(n) for n in args.sweep.split(","))
     summary: dict[str, Any] = {
         "command": command,
@@ -397,7 +397,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     out = Path(args.output_dir)
     out.mkdir(parents=True, exist_ok=True)
-    command = "nice -n 5 python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
+    command = "python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
     summary: dict[str, Any] = {
         "command": command,
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",

@@ -87,7 +87,7 @@ def sweep(args: argparse.Namespace) -> None:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     print(f"# LLMPlanner query latency sweep, {args.queries} queries per row, torch threads={args.threads}")
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load[0]:.1f} at start")
-    print(f"# command: nice -n 10 python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
+    print(f"# command: python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
     base = LLMPlanner(seed=args.seed, progress=False)
     rows = []
     for n in (int(x) for x in args.sweep_n.split(",")):
@@ -151,7 +151,7 @@ def main() -> None:
     load_avg = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"# LLMPlanner latency, N={args.n_agents}, {args.queries} queries, torch threads={args.threads}")
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load_avg:.1f} at start")
-    print(f"# command: nice -n 10 python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
+    print(f"# command: python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
 
     start = time.perf_counter()
     shipped = LLMPlanner(seed=args.seed, progress=False)

@@ -295,6 +295,8 @@ def allocation_main(args: argparse.Namespace) -> None:
             Path(args.results).write_text(json.dumps(summary, indent=2))
 
     def drive(name: str, planner: Any) -> None:
+        if args.episodes < 1:
+            return
         summary["team_return"][name] = value = team_returns(planner, args.episodes, args.n_agents, args.episode_seed,
                                                              args.seed)  # fmt: skip
         print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
@@ -313,6 +315,18 @@ def allocation_main(args: argparse.Namespace) -> None:
     summary["finetunes"] = []
     for n in sweep:
         adapter = out / f"lora-{n}"
+        if args.reuse_adapters and (adapter / "adapter_config.json").is_file():
+            row = {"n_train": n, "adapter": str(adapter), "reused": True}  # trained by an earlier run: no times
+            tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
+            for decoding in ("sequential", "joint"):
+                tuned.decoding = decoding
+                summary["agreement"][f"fine-tuned on {n} ({decoding})"] = row[decoding] = allocation_agreement(
+                    tuned.allocate, heldout
+                )
+                report(f"fine-tuned on {n} ({decoding})")
+            summary["finetunes"].append(row)
+            save()
+            continue
         load, start, cpu = load_avg(), time.perf_counter(), time.process_time()
         result = finetune_planner(
             train[:n], None, adapter, mode="allocate", lora_r=args.lora_r,
@@ -351,12 +365,16 @@ def main() -> None:
     parser.add_argument("--conflict-share", type=float, default=None,
                         help="allocate mode: share of conflict states (two agents' nearest landmarks coincide) in "
                         "each training set, drawn from the collected pool; default: as collected (about 25%%)")
+    parser.add_argument("--reuse-adapters", action="store_true",
+                        help="allocate mode: evaluate the OUTPUT_DIR/lora-N adapters an earlier run left instead of "
+                        "training them again (with --episodes 0: agreement only)")
     parser.add_argument("--pool", type=int, default=None,
                         help="allocate mode: training records collected (default: the largest --sweep count); "
                         "--conflict-share draws its sets from them")
     parser.add_argument("--n-samples", type=int, default=1800, help="A* training records (the target allows 2000)")
     parser.add_argument("--n-heldout", type=int, default=300, help="held-out A* records, from other seeds")
-    parser.add_argument("--episodes", type=int, default=20, help="env episodes per policy for the team return")
+    parser.add_argument("--episodes", type=int, default=20,
+                        help="env episodes per policy for the team return (allocate mode: 0 skips it)")
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--scale", type=float, default=100.0,
                         help="prompt resolution of the fine-tuned planner (the shipped default prompt uses 10)")  # fmt: skip

@@ -118,3 +118,12 @@ def test_plot_bad_input_and_missing_package(runs, tmp_path, capsys, monkeypatch)
     monkeypatch.setitem(sys.modules, "rliable", None)  # as if not installed
     assert main(["plot", str(runs), "--out", str(tmp_path / "o")]) == 1
     assert "pip install 'sb3_qmix[experiments]'" in capsys.readouterr().err
+
+
+def test_interval_cells_keep_the_digits_small_returns_need():
+    """LBF / RWARE returns lie in [0, 1]: one decimal would print 0.2 [0.1, 0.3] for 0.215 [0.05, 0.275]."""
+    from sb3_qmix.experiments.plotting import _ci
+
+    assert _ci((0.215, 0.05, 0.275)) == "0.215 [0.050, 0.275]"
+    assert _ci((-42.84, -45.1, -40.0)) == "-42.8 [-45.1, -40.0]"
+    assert _ci(None) == "-"

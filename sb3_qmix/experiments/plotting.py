@@ -290,7 +290,9 @@ def _ci(values: tuple[float, float, float] | None) -> str:
     if values is None:
         return "-"
     point, low, high = values
-    return f"{point:.1f} [{low:.1f}, {high:.1f}]"
+    # one decimal for returns like simple_spread's (tens), three for returns within [-1, 1] (LBF, RWARE)
+    digits = 1 if max(abs(point), abs(low), abs(high)) >= 1 else 3
+    return f"{point:.{digits}f} [{low:.{digits}f}, {high:.{digits}f}]"
 
 
 def _median_steps(summary: ExperimentSummary) -> str:

@@ -70,7 +70,9 @@ def main() -> None:
     arms = args.arms or [name for name in data if name != args.baseline]
     base = data[args.baseline]
     base_final = float(np.mean([run["final"] for run in base.values()]))
-    print(f"\n{args.runs_dir}: baseline {args.baseline!r}, final mean {base_final:.1f} over {len(base)} seeds\n")
+    # one decimal for simple_spread's returns (tens), three for returns within [0, 1] (LBF, RWARE tiny)
+    d = 1 if max(abs(arm[s]["final"]) for arm in data.values() for s in arm) >= 1 else 3
+    print(f"\n{args.runs_dir}: baseline {args.baseline!r}, final mean {base_final:.{d}f} over {len(base)} seeds\n")
     print(f"| arm | seeds | final return per seed | mean | minus {args.baseline} (95% CI) | steps to match |")
     print("|---|---|---|---|---|---|")
     for name in [args.baseline, *arms]:
@@ -78,15 +80,15 @@ def main() -> None:
         if not arm:
             print(f"| {name} | 0 | - | - | - | - |")
             continue
-        finals = " / ".join(f"{arm[s]['final']:.1f}" for s in sorted(arm))
+        finals = " / ".join(f"{arm[s]['final']:.{d}f}" for s in sorted(arm))
         mean = np.mean([run["final"] for run in arm.values()])
-        diff = "-" if name == args.baseline else "{:+.1f} ± {:.1f} (n={})".format(*paired(arm, base))
+        diff = "-" if name == args.baseline else "{:+.{d}f} ± {:.{d}f} (n={})".format(*paired(arm, base), d=d)
         match = steps_to_match(arm, base_final)
-        print(f"| {name} | {len(arm)} | {finals} | {mean:.1f} | {diff} | {'-' if match is None else f'{match:,}'} |")
+        print(f"| {name} | {len(arm)} | {finals} | {mean:.{d}f} | {diff} | {'-' if match is None else f'{match:,}'} |")
     for pair in args.pairs:
         a, b = pair.split(":")
         if a in data and b in data:
-            print("\n{} minus {}: {:+.1f} ± {:.1f} (95% t-interval, n={})".format(a, b, *paired(data[a], data[b])))
+            print("\n{} minus {}: {:+.{d}f} ± {:.{d}f} (95% t-interval, n={})".format(a, b, *paired(data[a], data[b]), d=d))
 
 
 if __name__ == "__main__":

@@ -280,9 +280,10 @@ def allocation_main(args: argparse.Namespace) -> None:
 
     def report(name: str) -> None:
         v = summary["agreement"][name]
+        keys = ("state_agreement_on_conflicts", "state_agreement_elsewhere")
+        hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
         print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
-              f"(conflict states {v['state_agreement_on_conflicts']:.3f}, others {v['state_agreement_elsewhere']:.3f})",
-              flush=True)  # fmt: skip
+              f"(conflict states {hard}, others {easy})", flush=True)  # fmt: skip
 
     for name in list(summary["agreement"]):
         report(name)

@@ -47,6 +47,27 @@ def load_avg() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else []
 
 
+def start_run(args: argparse.Namespace) -> tuple[Path, str, dict[str, Any]]:
+    """Set the torch threads, make the output folder and start the summary (command, machine, load); print its head.
+
+    :return: the output folder, the command line and the summary
+    """
+    import torch
+
+    torch.set_num_threads(args.threads)
+    out = Path(args.output_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    command = "python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
+    summary: dict[str, Any] = {
+        "command": command,
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
+        "settings": vars(args),
+        "load_before": load_avg(),
+    }
+    print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
+    return out, command, summary
+
+
 def batched(records: list[dict[str, Any]], size: int) -> Any:
     """Observation Dicts of ``size`` records at a time, with the records' expert actions."""
     for start in range(0, len(records), size):
@@ -243,23 +264,11 @@ def allocation_references(seed: int) -> dict[str, Any]:
 
 def allocation_main(args: argparse.Namespace) -> None:
     """Allocation mode: agreement with the optimal allocation against training samples, fine-tune time, team return."""
-    import torch
-
     from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
     from sb3_qmix.planners import AStarPlanner, LLMPlanner
 
-    torch.set_num_threads(args.threads)
-    out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
+    out, command, summary = start_run(args)
     sweep = sorted(int(n) for n in args.sweep.split(","))
-    summary: dict[str, Any] = {
-        "command": command,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
-        "settings": vars(args),
-        "load_before": load_avg(),
-    }
-    print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
     env_kwargs = {"N": args.n_agents}
     train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep + [args.pool or 0]), path=out / "train.jsonl",
                                         seed=args.seed, mode="allocate", explore=args.explore, env_kwargs=env_kwargs,
@@ -407,23 +416,12 @@ def main() -> None:
         allocation_main(args)
         return
 
-    import torch
     import transformers
 
     from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
     from sb3_qmix.planners import AStarPlanner, HungarianPlanner, LLMPlanner, PlanningPrompt
 
-    torch.set_num_threads(args.threads)
-    out = Path(args.output_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    command = "python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
-    summary: dict[str, Any] = {
-        "command": command,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
-        "settings": vars(args),
-        "load_before": load_avg(),
-    }
-    print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
+    out, command, summary = start_run(args)
     env_kwargs = {"N": args.n_agents}
     prompt = PlanningPrompt(scale=args.scale)
 

@@ -67,10 +67,8 @@ class BasePlanner(ABC):
     """
 
     def __init__(self, task: TaskLike = "simple_spread") -> None:
-        from sb3_qmix.planners.grid import GridTask  # here: grid imports this module
-
         self.task: TaskAdapter = get_task(task)
-        if isinstance(self.task, GridTask):  # it cannot parse observations: fail now, not at the first predict
+        if not self.task.reads_observations:  # it cannot parse observations: fail now, not at the first predict
             raise TypeError(
                 f"{type(self).__name__} plans from the agents' observations, which the {self.task.name!r} grid task "
                 "does not read. Fix: use that env's grid planner (RwarePlanner, LbfPlanner; expert 'rware' / 'lbf')."

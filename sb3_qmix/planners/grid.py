@@ -40,6 +40,8 @@ class GridTask(TaskAdapter):
     :param actions: the env's actions
     """
 
+    reads_observations = False
+
     def __init__(self, actions: GridActions) -> None:
         super().__init__()
         self.dynamics = actions  # type: ignore[assignment]  # BasePlanner-style code reads dynamics.n_actions

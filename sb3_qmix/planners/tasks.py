@@ -105,6 +105,8 @@ class TaskAdapter(ABC):
 
     #: human-readable name, used in error messages
     name: str = "task"
+    #: whether :meth:`parse` reads the per-agent observations (what BasePlanner subclasses plan from)
+    reads_observations: bool = True
 
     def __init__(self, dynamics: PointMassDynamics | None = None, agent_radius: float = 0.15) -> None:
         self.dynamics = dynamics if dynamics is not None else PointMassDynamics()

@@ -20,12 +20,14 @@ import time
 PROCESS_START = time.perf_counter()  # before the heavy imports: the clock of a cold start
 
 import argparse  # noqa: E402
+import inspect  # noqa: E402
 import json  # noqa: E402
 
 import torch as th  # noqa: E402
 from common import parse_overrides  # noqa: E402
 from stable_baselines3.common.callbacks import BaseCallback  # noqa: E402
 from stable_baselines3.common.evaluation import evaluate_policy  # noqa: E402
+from stable_baselines3.common.utils import LinearSchedule  # noqa: E402
 from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
 
 from sb3_qmix import QMIX  # noqa: E402
@@ -38,9 +40,19 @@ FAST_PRESET = dict(n_envs=64, train_freq=(25, "step"), gradient_steps=8, learnin
 class TimedEvaluation(BaseCallback):
     """Evaluate every ``eval_freq`` env steps; keep a clock of training time that excludes evaluation."""
 
-    def __init__(self, eval_env: VecMonitor, eval_freq: int, episodes: int, target: float, start: float) -> None:
+    def __init__(
+        self,
+        eval_env: VecMonitor,
+        eval_freq: int,
+        episodes: int,
+        target: float,
+        start: float,
+        stop_at_target: bool = False,
+        stop_timesteps: int | None = None,
+    ) -> None:
         super().__init__()
         self.eval_env, self.eval_freq, self.episodes, self.target = eval_env, eval_freq, episodes, target
+        self.stop_at_target, self.stop_timesteps = stop_at_target, stop_timesteps
         self.start, self.eval_seconds, self.next_eval = start, 0.0, eval_freq
         self.rows: list[dict[str, float]] = []
         self.time_to_target: float | None = None
@@ -52,7 +64,9 @@ class TimedEvaluation(BaseCallback):
         if self.num_timesteps >= self.next_eval:
             self.next_eval += self.eval_freq
             self.evaluate()
-        return True
+        if self.stop_timesteps is not None and self.num_timesteps >= self.stop_timesteps:
+            return False
+        return not (self.stop_at_target and self.time_to_target is not None)
 
     def evaluate(self) -> None:
         began, seconds = time.perf_counter(), self.train_seconds()
@@ -74,7 +88,19 @@ def main() -> None:
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--target", type=float, default=-34.0, help="team return whose first reach is timed")
     parser.add_argument("--eval-freq", type=int, default=250_000)
+    parser.add_argument(
+        "--stop-at-target", action="store_true", help="end training at the first evaluation that reaches --target"
+    )
     parser.add_argument("--eval-episodes", type=int, default=200)
+    parser.add_argument(
+        "--stop-timesteps",
+        type=int,
+        default=None,
+        help="end training after this many env steps; the schedules still span --total-timesteps",
+    )
+    parser.add_argument(
+        "--lr-final", type=float, default=None, help="decay the learning rate linearly to this value over --total-timesteps"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="QMIX keyword overrides of the preset")
@@ -82,10 +108,18 @@ def main() -> None:
     th.set_num_threads(args.threads)
 
     kwargs = {**FAST_PRESET, **parse_overrides(args.set)}
+    if args.lr_final is not None:
+        kwargs["learning_rate"] = LinearSchedule(
+            kwargs.get("learning_rate", inspect.signature(QMIX).parameters["learning_rate"].default),
+            args.lr_final,
+            end_fraction=1.0,
+        )
     start = PROCESS_START
     model = QMIX(args.policy, "simple_spread_v3", env_kwargs=dict(N=args.n_agents), seed=args.seed, **kwargs)
     eval_env = VecMonitor(VecSimpleSpread(n_envs=args.eval_episodes, N=args.n_agents, seed=10_000))
-    timer = TimedEvaluation(eval_env, args.eval_freq, args.eval_episodes, args.target, start)
+    timer = TimedEvaluation(
+        eval_env, args.eval_freq, args.eval_episodes, args.target, start, args.stop_at_target, args.stop_timesteps
+    )
     model.learn(args.total_timesteps, callback=timer)
     train_seconds = timer.train_seconds()
     if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:
@@ -111,7 +145,7 @@ def main() -> None:
         target=args.target,
         seconds_to_target=None if timer.time_to_target is None else round(timer.time_to_target, 1),
     )
-    print(json.dumps(summary))
+    print(json.dumps(summary, default=repr))
 
 
 if __name__ == "__main__":

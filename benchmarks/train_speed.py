@@ -1,7 +1,10 @@
 """Training speed of QMIX on VecSimpleSpread: env steps/s and wall time to a target team return.
 
-    python benchmarks/train_speed.py                                   # the fast preset, 5M steps
-    python benchmarks/train_speed.py --total-timesteps 1000000 --set gradient_steps=16
+    python benchmarks/train_speed.py --seed 0                          # the fast preset, 5M steps
+    python benchmarks/train_speed.py --seed 0 --set learning_rate=1e-3 target_update_interval=2000 \
+        exploration_final_eps=0.05                                     # the previous preset
+    python benchmarks/train_speed.py --eval-freq 100000 --stop-at-target --stop-timesteps 2000000 \
+        --set learning_rate=2e-3 target_update_interval=16000           # screen a lever on the 5M schedules
     py-spy record -f raw -o prof.txt -- python benchmarks/train_speed.py --total-timesteps 500000  # profile
 
 The clock starts when the process does (a cold start: imports and model construction included)
@@ -20,7 +23,6 @@ import time
 PROCESS_START = time.perf_counter()  # before the heavy imports: the clock of a cold start
 
 import argparse  # noqa: E402
-import inspect  # noqa: E402
 import json  # noqa: E402
 
 import torch as th  # noqa: E402
@@ -33,8 +35,20 @@ from stable_baselines3.common.vec_env import VecMonitor  # noqa: E402
 from sb3_qmix import QMIX  # noqa: E402
 from sb3_qmix.envs import VecSimpleSpread, make_ma_vec_env  # noqa: E402
 
-#: the preset this benchmark measures: 64 worlds, one update of 32 episodes per 8 collected episodes
-FAST_PRESET = dict(n_envs=64, train_freq=(25, "step"), gradient_steps=8, learning_starts=10_000)
+#: the preset this benchmark measures (examples/fast_preset.py): 64 worlds, one update of 32 episodes
+#: per 8 collected episodes, a learning rate decayed linearly from 2e-3 to 2e-5, a hard target
+#: update every 16,000 env steps (80 updates) and a final epsilon of 0.02 (docs/results.md)
+FAST_PRESET = dict(
+    n_envs=64,
+    train_freq=(25, "step"),
+    gradient_steps=8,
+    learning_starts=10_000,
+    learning_rate=LinearSchedule(2e-3, 2e-5, end_fraction=1.0),
+    target_update_interval=16_000,
+    exploration_final_eps=0.02,
+)
+#: the preset before (docs/results.md, "Training fast on VecSimpleSpread"): ``--set`` these to rerun it
+PREVIOUS_PRESET = dict(learning_rate=1e-3, target_update_interval=2_000, exploration_final_eps=0.05)
 
 
 class TimedEvaluation(BaseCallback):
@@ -99,21 +113,30 @@ def main() -> None:
         help="end training after this many env steps; the schedules still span --total-timesteps",
     )
     parser.add_argument(
-        "--lr-final", type=float, default=None, help="decay the learning rate linearly to this value over --total-timesteps"
+        "--lr-final",
+        type=float,
+        default=None,
+        help="decay the learning rate linearly from its start to this value over --total-timesteps",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="QMIX keyword overrides of the preset")
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="QMIX keyword overrides of the preset (the previous preset: "
+        + " ".join(f"{k}={v}" for k, v in PREVIOUS_PRESET.items())
+        + ")",
+    )
     args = parser.parse_args()
     th.set_num_threads(args.threads)
 
     kwargs = {**FAST_PRESET, **parse_overrides(args.set)}
     if args.lr_final is not None:
-        kwargs["learning_rate"] = LinearSchedule(
-            kwargs.get("learning_rate", inspect.signature(QMIX).parameters["learning_rate"].default),
-            args.lr_final,
-            end_fraction=1.0,
-        )
+        start_lr = kwargs["learning_rate"]
+        start_lr = start_lr.start if isinstance(start_lr, LinearSchedule) else start_lr
+        kwargs["learning_rate"] = LinearSchedule(start_lr, args.lr_final, end_fraction=1.0)
     start = PROCESS_START
     model = QMIX(args.policy, "simple_spread_v3", env_kwargs=dict(N=args.n_agents), seed=args.seed, **kwargs)
     eval_env = VecMonitor(VecSimpleSpread(n_envs=args.eval_episodes, N=args.n_agents, seed=10_000))

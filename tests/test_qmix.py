@@ -9,6 +9,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
 from toy_envs import HeteroEnv
 
@@ -144,6 +145,19 @@ def test_replay_buffer_save_load(tmp_path):
     model2.load_replay_buffer(tmp_path / "buffer.pkl")
     assert model2.replay_buffer.size() == size
     np.testing.assert_array_equal(model2.replay_buffer.actions, model.replay_buffer.actions)
+
+
+def test_learning_rate_schedule_drives_every_optimizer_and_survives_save_load(tmp_path):
+    schedule = LinearSchedule(1e-3, 1e-5, end_fraction=1.0)  # the fast preset's kind of schedule
+    model = QMIX("MlpPolicy", spread(), learning_rate=schedule, ensemble_size=2, seed=0, **FAST)
+    model.learn(400)
+    expected = schedule(model._current_progress_remaining)  # the last update's value
+    assert expected < 1e-4  # near the end of the run: well below the start
+    for optimizer in (model.policy.optimizer, model.ensemble.optimizer):
+        assert [group["lr"] for group in optimizer.param_groups] == pytest.approx([expected] * len(optimizer.param_groups))
+    model.save(tmp_path / "model.zip")
+    loaded = QMIX.load(tmp_path / "model.zip", env=spread())
+    assert loaded.lr_schedule(1.0) == pytest.approx(1e-3) and loaded.lr_schedule(0.0) == pytest.approx(1e-5)
 
 
 def test_same_seed_same_run():

@@ -7,8 +7,9 @@ env: simple_spread_v3
 env_kwargs: {N: 3}
 policy: RnnPolicy
 policy_kwargs: {rnn_type: gru, hidden_dim: 64}
-# The fast preset on VecSimpleSpread (docs/results.md, benchmarks/train_speed.py): 64 worlds, one
-# 32-episode update per 8 collected episodes.
+# The fast preset's shape on VecSimpleSpread (docs/results.md, benchmarks/train_speed.py): 64
+# worlds, one 32-episode update per 8 collected episodes. The preset's decayed learning rate and
+# target interval came later: the suites in docs/results.md ran with QMIX's defaults for them.
 n_envs: 64
 total_timesteps: 300_000
 algorithm: {train_freq: [25, step], gradient_steps: 8, learning_starts: 10_000}

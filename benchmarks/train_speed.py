@@ -95,6 +95,23 @@ class TimedEvaluation(BaseCallback):
         print(json.dumps(row), flush=True)
 
 
+class EarlyUpdates(BaseCallback):
+    """``gradient_steps`` updates per round for the first ``until`` env steps, then the model's own setting."""
+
+    def __init__(self, gradient_steps: int, until: int) -> None:
+        super().__init__()
+        self.early_steps, self.until, self.later_steps = gradient_steps, until, None
+
+    def _on_training_start(self) -> None:
+        self.later_steps = self.model.gradient_steps
+        self.model.gradient_steps = self.early_steps
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.until:
+            self.model.gradient_steps = self.later_steps
+        return True
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="MlpPolicy")
@@ -117,6 +134,13 @@ def main() -> None:
         type=float,
         default=None,
         help="decay the learning rate linearly from its start to this value over --total-timesteps",
+    )
+    parser.add_argument(
+        "--early-gradient-steps",
+        type=int,
+        nargs=2,
+        metavar=("K", "STEPS"),
+        help="K gradient steps per round for the first STEPS env steps, then the preset's",
     )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
@@ -143,7 +167,8 @@ def main() -> None:
     timer = TimedEvaluation(
         eval_env, args.eval_freq, args.eval_episodes, args.target, start, args.stop_at_target, args.stop_timesteps
     )
-    model.learn(args.total_timesteps, callback=timer)
+    callbacks = [timer] + ([EarlyUpdates(*args.early_gradient_steps)] if args.early_gradient_steps else [])
+    model.learn(args.total_timesteps, callback=callbacks)
     train_seconds = timer.train_seconds()
     if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:
         timer.evaluate()

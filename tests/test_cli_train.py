@@ -2,10 +2,14 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import pytest
 
 from sb3_qmix import QMIX
 from sb3_qmix.cli import main
+
+FAST_PRESET = Path(__file__).resolve().parent.parent / "examples" / "configs" / "fast_preset.yaml"
 
 
 def test_train_command_trains_evaluates_and_saves(tmp_path, capsys):
@@ -44,6 +48,18 @@ def test_train_command_with_config_and_overrides(tmp_path, capsys):
     assert model.policy_kwargs["rnn_type"] == "lstm" and model.policy_kwargs["hidden_dim"] == 4
     steps = [line.split(",")[0] for line in (tmp_path / "log" / "eval.csv").read_text().splitlines()[1:]]
     assert steps == ["0", "200", "400"]
+
+
+def test_train_fast_preset_config_decays_the_learning_rate_over_the_run(tmp_path):
+    code = main(["train", str(FAST_PRESET), "--total-timesteps", "12800", "--log-dir", str(tmp_path),
+                 "--eval-episodes", "1", "--set", "algorithm.learning_starts=3200", "algorithm.learning_rate.end=1e-4",
+                 "eval.episodes=1", "policy_kwargs.hidden_dim=8"])  # fmt: skip
+    assert code == 0
+    model = QMIX.load(tmp_path / "model.zip")
+    assert model.num_timesteps == 12800 and model.n_envs == 64 and model.target_update_interval == 16_000
+    assert model.lr_schedule(1.0) == pytest.approx(2e-3) and model.lr_schedule(0.0) == pytest.approx(1e-4)
+    # the run's last updates used the decayed rate, not the start
+    assert model.policy.optimizer.param_groups[0]["lr"] < 2e-4
 
 
 # ---------------------------------------------------------------------------------------------

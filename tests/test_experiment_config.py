@@ -48,6 +48,28 @@ def test_every_shipped_suite_validates(name):
     assert suite.seeds == list(range(len(suite.seeds))) and len(suite.seeds) >= 2 and len(suite.experiments) >= 3
 
 
+def test_learning_rate_mapping_is_a_linear_schedule_and_bad_ones_are_named(tmp_path):
+    config = load_config(write(tmp_path, "algorithm: {learning_rate: {start: 3.0e-3, end: 1.0e-4}}"))
+    assert config.algorithm["learning_rate"] == {"start": 3e-3, "end": 1e-4, "end_fraction": 1.0}
+    schedule = config.qmix_kwargs()["learning_rate"]
+    assert (
+        schedule(1.0) == pytest.approx(3e-3)
+        and schedule(0.5) == pytest.approx(1.55e-3)
+        and schedule(0.0) == pytest.approx(1e-4)
+    )
+    half = load_config(write(tmp_path, "algorithm: {learning_rate: {start: 1.0e-3, end: 0, end_fraction: 0.5}}"))
+    assert half.qmix_kwargs()["learning_rate"](0.5) == 0.0  # decayed over the first half, then held
+    assert load_config(write(tmp_path, "algorithm: {learning_rate: 5.0e-4}")).qmix_kwargs()["learning_rate"] == 5e-4
+    for text, message in [
+        ("{stat: 1.0e-3, end: 0}", r"unknown key 'algorithm\.learning_rate\.stat'\. Did you mean 'start'\?"),
+        ("{start: 1.0e-3}", r"'algorithm\.learning_rate' is a linear schedule and needs 'end'"),
+        ("{start: fast, end: 0}", r"'algorithm\.learning_rate\.start' must be a number >= 0, got 'fast'"),
+        ("{start: 1.0e-3, end: 0, end_fraction: 1.5}", r"'algorithm\.learning_rate\.end_fraction' must be in \(0, 1\]"),
+    ]:
+        with pytest.raises(ConfigError, match=message):
+            load_config(write(tmp_path, f"algorithm: {{learning_rate: {text}}}"))
+
+
 def test_shipped_configs_are_the_papers_experiments():
     gru, lstm = load_config(CONFIGS / "exp1_qmix_gru.yaml"), load_config(CONFIGS / "exp1_qmix_lstm.yaml")
     assert (gru.policy, gru.policy_kwargs["rnn_type"]) == ("RnnPolicy", "gru")

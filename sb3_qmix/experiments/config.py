@@ -13,6 +13,7 @@ An experiment config describes one training run (in the rl-baselines3-zoo spirit
     total_timesteps: 100_000
     algorithm:                     # keyword arguments of sb3_qmix.QMIX
       ensemble_size: 5
+      learning_rate: {start: 2.0e-3, end: 2.0e-5}   # or a number; a mapping decays linearly over the run
     expert:                        # optional: an ExpertExplorationCallback
       planner: astar               # astar | hungarian | random | llm | openai | rware | lbf
       planner_kwargs: {}           # keyword arguments of the planner class
@@ -61,6 +62,7 @@ from sb3_qmix.experiments.validation import (
     as_int,
     check_choice,
     check_keys,
+    check_linear_schedule,
     check_value,
     is_int,
     is_number,
@@ -368,7 +370,10 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
             raise unknown_key(
                 file, "algorithm", key, list(qmix_params), f" {hints.get(key, '')}".rstrip(), suggest=key not in hints
             )
-        algorithm[key] = check_value(value, qmix_params[key], file, f"algorithm.{key}")
+        if key == "learning_rate" and isinstance(value, Mapping):  # {start, end, end_fraction}: linear decay
+            algorithm[key] = check_linear_schedule(value, file, "algorithm.learning_rate")
+        else:
+            algorithm[key] = check_value(value, qmix_params[key], file, f"algorithm.{key}")
     if "mixer" in algorithm:
         check_choice(algorithm["mixer"], ("qmix", "vdn"), file, "algorithm.mixer")
     if isinstance(algorithm.get("train_freq"), list):

@@ -148,6 +148,10 @@ class ExperimentConfig:
     def qmix_kwargs(self) -> dict[str, Any]:
         """:return: keyword arguments of ``QMIX(policy, env, **kwargs)`` (without tensorboard_log / verbose)."""
         kwargs = dict(self.algorithm)
+        if isinstance(kwargs.get("learning_rate"), dict):  # the YAML form of SB3's LinearSchedule
+            from stable_baselines3.common.utils import LinearSchedule  # here: loading a config needs no torch
+
+            kwargs["learning_rate"] = LinearSchedule(**kwargs["learning_rate"])
         if "train_freq" in kwargs and isinstance(kwargs["train_freq"], list):
             kwargs["train_freq"] = tuple(kwargs["train_freq"])  # SB3 takes (n, "episode") as a tuple
         policy_kwargs = dict(self.policy_kwargs)

@@ -132,6 +132,41 @@ def check_value(value: Any, param: inspect.Parameter, file: str, where: str) -> 
     return value
 
 
+#: the keys of a linear schedule in YAML (SB3's ``LinearSchedule(start, end, end_fraction)``)
+LINEAR_SCHEDULE_KEYS = ["start", "end", "end_fraction"]
+
+
+def check_linear_schedule(value: Mapping[str, Any], file: str, where: str) -> dict[str, float]:
+    """Check ``{start: 2e-3, end: 2e-5, end_fraction: 1.0}``: a value going linearly from ``start`` to ``end``
+    over the first ``end_fraction`` of the run (1.0 when left out), then held.
+
+    :return: the schedule with every key filled in.
+    :raises ConfigError: for an unknown or missing key, a value that is not a number, or an ``end_fraction``
+        outside ``(0, 1]``.
+    """
+    check_keys(value, LINEAR_SCHEDULE_KEYS, file, where)
+    missing = [key for key in ("start", "end") if key not in value]
+    if missing:
+        raise ConfigError(
+            f"{file}: {where!r} is a linear schedule and needs {' and '.join(map(repr, missing))}. "
+            f"Fix: e.g. '{where.rsplit('.', 1)[-1]}: {{start: 2.0e-3, end: 2.0e-5}}', or a number for a constant.",
+            key=where,
+        )
+    out = dict(value)
+    out.setdefault("end_fraction", 1.0)
+    for key, number in out.items():
+        if not is_number(number) or number < 0:
+            raise ConfigError(f"{file}: '{where}.{key}' must be a number >= 0, got {number!r}.", key=f"{where}.{key}")
+        out[key] = float(number)
+    if not 0.0 < out["end_fraction"] <= 1.0:
+        raise ConfigError(
+            f"{file}: '{where}.end_fraction' must be in (0, 1] (the share of the run the decay takes), "
+            f"got {out['end_fraction']!r}.",
+            key=f"{where}.end_fraction",
+        )
+    return out
+
+
 def check_choice(value: Any, choices: tuple[str, ...] | list[str], file: str, where: str) -> None:
     """:raises ConfigError: if ``value`` is not one of ``choices`` (with the closest one)."""
     if value not in choices:

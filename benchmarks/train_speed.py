@@ -112,6 +112,19 @@ class EarlyUpdates(BaseCallback):
         return True
 
 
+class LateUpdates(BaseCallback):
+    """From env step ``after`` on, ``gradient_steps`` updates of ``batch_size`` episodes per round."""
+
+    def __init__(self, after: int, gradient_steps: int, batch_size: int) -> None:
+        super().__init__()
+        self.after, self.gradient_steps, self.batch_size = after, gradient_steps, batch_size
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self.after:
+            self.model.gradient_steps, self.model.batch_size = self.gradient_steps, self.batch_size
+        return True
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="MlpPolicy")
@@ -142,6 +155,13 @@ def main() -> None:
         metavar=("K", "STEPS"),
         help="K gradient steps per round for the first STEPS env steps, then the preset's",
     )
+    parser.add_argument(
+        "--late-updates",
+        type=int,
+        nargs=3,
+        metavar=("STEPS", "K", "BATCH"),
+        help="from env step STEPS on, K gradient steps of BATCH episodes per round",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument(
@@ -168,6 +188,7 @@ def main() -> None:
         eval_env, args.eval_freq, args.eval_episodes, args.target, start, args.stop_at_target, args.stop_timesteps
     )
     callbacks = [timer] + ([EarlyUpdates(*args.early_gradient_steps)] if args.early_gradient_steps else [])
+    callbacks += [LateUpdates(*args.late_updates)] if args.late_updates else []
     model.learn(args.total_timesteps, callback=callbacks)
     train_seconds = timer.train_seconds()
     if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:

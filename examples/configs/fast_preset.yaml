@@ -1,7 +1,9 @@
 # The fast preset (examples/fast_preset.py; docs/results.md, "The fast preset"): MlpPolicy on 64
 # VecSimpleSpread worlds, one 32-episode update per 8 collected episodes, the learning rate
 # decayed linearly from 2e-3 to 2e-5 over the run, a hard target copy every 16,000 env steps
-# (80 updates) and a final epsilon of 0.02. About -26 after 5M steps, 6 minutes on 2 cores.
+# (80 updates) and a final epsilon of 0.02. Measured (seed 0, 2026-12-15): 5M steps in 6.5
+# minutes with the evaluations, then -24.7 +/- 9.1 over 100 mpe2 episodes, the same model as
+# `python benchmarks/train_speed.py --seed 0` (docs/results.md, "The fast preset").
 #   sb3-qmix train examples/configs/fast_preset.yaml
 description: QMIX fast preset, MlpPolicy, simple_spread N=3
 env: simple_spread_v3

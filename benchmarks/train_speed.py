@@ -4,7 +4,8 @@
     python benchmarks/train_speed.py --seed 0 --set learning_rate=1e-3 target_update_interval=2000 \
         exploration_final_eps=0.05                                     # the previous preset
     python benchmarks/train_speed.py --eval-freq 100000 --stop-at-target --stop-timesteps 2000000 \
-        --set learning_rate=2e-3 target_update_interval=16000           # screen a lever on the 5M schedules
+        --set gamma=0.85                                               # screen a lever on the 5M schedules
+    python benchmarks/train_speed.py --seed 0 --late-updates 2500000 16 32   # 16 updates per round from 2.5M on
     py-spy record -f raw -o prof.txt -- python benchmarks/train_speed.py --total-timesteps 500000  # profile
 
 The clock starts when the process does (a cold start: imports and model construction included)

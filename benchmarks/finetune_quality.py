@@ -47,10 +47,10 @@ def load_avg() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()] if hasattr(os, "getloadavg") else []
 
 
-def start_run(args: argparse.Namespace) -> tuple[Path, str, dict[str, Any]]:
+def start_run(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
     """Set the torch threads, make the output folder and start the summary (command, machine, load); print its head.
 
-    :return: the output folder, the command line and the summary
+    :return: the output folder and the summary (its ``command`` is the command line)
     """
     import torch
 
@@ -65,7 +65,7 @@ def start_run(args: argparse.Namespace) -> tuple[Path, str, dict[str, Any]]:
         "load_before": load_avg(),
     }
     print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
-    return out, command, summary
+    return out, summary
 
 
 def batched(records: list[dict[str, Any]], size: int) -> Any:
@@ -267,7 +267,7 @@ def allocation_main(args: argparse.Namespace) -> None:
     from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
     from sb3_qmix.planners import AStarPlanner, LLMPlanner
 
-    out, command, summary = start_run(args)
+    out, summary = start_run(args)
     sweep = sorted(int(n) for n in args.sweep.split(","))
     env_kwargs = {"N": args.n_agents}
     train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep + [args.pool or 0]), path=out / "train.jsonl",
@@ -421,7 +421,7 @@ def main() -> None:
     from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
     from sb3_qmix.planners import AStarPlanner, HungarianPlanner, LLMPlanner, PlanningPrompt
 
-    out, command, summary = start_run(args)
+    out, summary = start_run(args)
     env_kwargs = {"N": args.n_agents}
     prompt = PlanningPrompt(scale=args.scale)
 
@@ -517,7 +517,7 @@ def main() -> None:
         Path(args.results).parent.mkdir(parents=True, exist_ok=True)
         Path(args.results).write_text(json.dumps(summary, indent=2))
     lines = [
-        f"`{command}`", "", f"{summary['machine']}; load average before {summary['load_before']}, "
+        f"`{summary['command']}`", "", f"{summary['machine']}; load average before {summary['load_before']}, "
         f"after {summary['load_after']}", "",
         f"- collection of {len(train)} + {len(heldout)} A* records: {summary['collect_seconds']} s",
         f"- fine-tune: {result.steps} steps on {result.n_train} records, {summary['finetune_seconds']} s wall "

@@ -96,33 +96,26 @@ class TimedEvaluation(BaseCallback):
         print(json.dumps(row), flush=True)
 
 
-class EarlyUpdates(BaseCallback):
-    """``gradient_steps`` updates per round for the first ``until`` env steps, then the model's own setting."""
+class UpdatePhases(BaseCallback):
+    """Change the update schedule during the run: from each phase's first env step on, its updates per round.
 
-    def __init__(self, gradient_steps: int, until: int) -> None:
+    :param phases: ``(from_step, gradient_steps, batch_size)`` rows; ``None`` keeps the model's own setting.
+    """
+
+    def __init__(self, phases: list[tuple[int, int | None, int | None]]) -> None:
         super().__init__()
-        self.early_steps, self.until, self.later_steps = gradient_steps, until, None
+        self.phases = sorted(phases)
 
     def _on_training_start(self) -> None:
-        self.later_steps = self.model.gradient_steps
-        self.model.gradient_steps = self.early_steps
+        self.own = (self.model.gradient_steps, self.model.batch_size)
+        self._on_step()
 
     def _on_step(self) -> bool:
-        if self.num_timesteps >= self.until:
-            self.model.gradient_steps = self.later_steps
-        return True
-
-
-class LateUpdates(BaseCallback):
-    """From env step ``after`` on, ``gradient_steps`` updates of ``batch_size`` episodes per round."""
-
-    def __init__(self, after: int, gradient_steps: int, batch_size: int) -> None:
-        super().__init__()
-        self.after, self.gradient_steps, self.batch_size = after, gradient_steps, batch_size
-
-    def _on_step(self) -> bool:
-        if self.num_timesteps >= self.after:
-            self.model.gradient_steps, self.model.batch_size = self.gradient_steps, self.batch_size
+        started = [phase for phase in self.phases if phase[0] <= self.num_timesteps]
+        if started:
+            _, gradient_steps, batch_size = started[-1]
+            self.model.gradient_steps = self.own[0] if gradient_steps is None else gradient_steps
+            self.model.batch_size = self.own[1] if batch_size is None else batch_size
         return True
 
 
@@ -188,9 +181,13 @@ def main() -> None:
     timer = TimedEvaluation(
         eval_env, args.eval_freq, args.eval_episodes, args.target, start, args.stop_at_target, args.stop_timesteps
     )
-    callbacks = [timer] + ([EarlyUpdates(*args.early_gradient_steps)] if args.early_gradient_steps else [])
-    callbacks += [LateUpdates(*args.late_updates)] if args.late_updates else []
-    model.learn(args.total_timesteps, callback=callbacks)
+    phases: list[tuple[int, int | None, int | None]] = []
+    if args.early_gradient_steps:  # K updates until STEPS, then the preset's
+        k, until = args.early_gradient_steps
+        phases += [(0, k, None), (until, None, None)]
+    if args.late_updates:
+        phases.append(tuple(args.late_updates))
+    model.learn(args.total_timesteps, callback=[timer, UpdatePhases(phases)])
     train_seconds = timer.train_seconds()
     if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:
         timer.evaluate()

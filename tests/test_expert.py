@@ -219,6 +219,51 @@ def test_state_dict_carries_counters_and_the_adaptive_threshold_over():
     assert 0.05 < np.mean(flags) < 0.2
 
 
+def gate_selectivity(n_envs: int, env_steps: int = 24_000, p: float = 0.2, seed: int = 0) -> tuple[float, float]:
+    """Drive the adaptive gate on a known i.i.d. uncertainty stream whose scale drifts up 3x.
+
+    :return: the query rate and the share of the gate's picks that fall in the stream's true top ``p``.
+    """
+    rng = np.random.default_rng(seed)
+    model = qmix(ensemble_size=2, n_envs=n_envs, seed=seed)
+    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), target_query_rate=p, warmup_steps=0, max_query_fraction=1.0))
+    top = np.exp(0.8416)  # the 1 - p quantile of lognormal(0, 1) at p = 0.2
+    steps = env_steps // n_envs
+    picks = hits = 0
+    for step in range(steps):
+        scale = np.exp(1.1 * step / steps)
+        u = scale * rng.lognormal(0.0, 1.0, size=n_envs)
+        used = drive(model, u)
+        picks += used.sum()
+        hits += (used & (u > top * scale)).sum()
+    return picks / (steps * n_envs), hits / max(picks, 1)
+
+
+def test_gate_selectivity_does_not_depend_on_the_number_of_envs():
+    # The threshold's step once grew with n_envs (a sum over envs): at 64 envs it then jumped so far
+    # per vector step that the gate's picks fell towards a random 20% (issue 20).
+    rate_1, selectivity_1 = gate_selectivity(1)
+    assert rate_1 == pytest.approx(0.2, abs=0.03) and selectivity_1 > 0.8
+    for n_envs in (8, 64):
+        rate, selectivity = gate_selectivity(n_envs)
+        assert rate == pytest.approx(0.2, abs=0.03), (n_envs, rate)
+        assert selectivity >= selectivity_1 - 0.03, (n_envs, selectivity, selectivity_1)
+
+
+def test_a_plan_cut_by_max_queries_does_not_resume_later():
+    model = qmix(ensemble_size=2, n_envs=1)
+    cb = attached(
+        model,
+        ExpertExplorationCallback(
+            ConstPlanner(), uncertainty_threshold=0.5, max_query_fraction=1.0, warmup_steps=0, plan_horizon=5, max_queries=2
+        ),
+    )
+    assert drive(model, np.ones(1)).all() and drive(model, np.zeros(1)).all()  # a plan of 5: steps 1 and 2
+    assert not drive(model, np.zeros(1)).any() and cb._plan_left[0] == 0, "the budget ends the plan"
+    cb.max_queries = 10  # (a budget raised later, e.g. by a resumed run with a larger cap)
+    assert not drive(model, np.zeros(1)).any(), "the cut plan does not come back"
+
+
 def test_max_query_fraction_is_a_hard_budget():
     model = qmix(ensemble_size=2, n_envs=8)
     cb = attached(

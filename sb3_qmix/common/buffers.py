@@ -24,7 +24,7 @@ class EpisodeBatch(NamedTuple):
     actions: th.Tensor  # (B, T, n_agents) int64
     rewards: th.Tensor  # (B, T)
     terminated: th.Tensor  # (B, T) 1.0 where the episode really ended (not a time limit)
-    filled: th.Tensor  # (B, T) 1.0 on real steps, 0.0 on padding
+    filled: th.Tensor  # (B, T) 1.0 on the steps to learn from, 0.0 on padding and burn-in steps
     expert: th.Tensor  # (B, T) 1.0 where an expert chose the joint action
     labels: th.Tensor  # (B, T, n_agents) int64 the expert's joint action where known (acted or advised), else -1
     indices: np.ndarray  # (B,) buffer slots sampled
@@ -37,8 +37,18 @@ class EpisodeReplayBuffer(ReplayBuffer):
     It subclasses SB3's ``ReplayBuffer`` (so ``save_replay_buffer`` / ``load_replay_buffer`` work)
     but stores ``(episode, step)`` arrays instead of flat transitions, because recurrent agents
     must be unrolled over whole episodes and feed-forward ones train on the same batches.
-    Only finished episodes are sampled. Episodes longer than ``max_episode_length`` continue
-    in a fresh slot (the recurrent state then restarts there, as in a truncated BPTT).
+    Only finished slots are sampled. Episodes longer than ``max_episode_length`` continue in a
+    fresh slot: a long episode is stored as fixed-length windows, whose last step bootstraps from
+    the next one's first observation. A recurrent agent unrolls each window from a zero hidden
+    state; with ``burn_in > 0`` a continuation window starts with the previous window's last
+    ``burn_in`` steps, which only warm the hidden state up (``filled`` is 0 there: no loss), as in
+    R2D2's burn-in (Kapturowski et al. 2019) without its stored hidden states.
+
+    Demonstrations (DQfD, Hester et al. 2018): a slot is a *demonstration* when at least
+    ``demo_threshold`` of its steps were chosen by the expert. Episodes the expert played
+    (warm-up) and the windows of an expert-played prefix (jump start) are demonstrations; an
+    episode of the learner's with some expert steps from an uncertainty gate (20% of its steps,
+    say) is not. ``expert_share`` and ``protected_fraction`` act on demonstrations only.
 
     :param buffer_size: capacity in transitions (SB3's unit); it holds
         ``buffer_size // max_episode_length`` episodes.
@@ -46,7 +56,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
     :param action_space: the adapter's ``MultiDiscrete`` action space.
     :param device: where sampled tensors go.
     :param n_envs: number of envs writing into the buffer.
-    :param max_episode_length: steps per slot.
+    :param max_episode_length: steps learnt from per slot (the window length of long episodes).
     :param optimize_memory_usage: accepted because SB3's ``OffPolicyAlgorithm`` passes it, and has no
         effect: each step's observation is stored once already (the next observation of step ``t`` is
         the observation of step ``t + 1``), which is what SB3's option achieves. ``True`` warns.
@@ -56,6 +66,10 @@ class EpisodeReplayBuffer(ReplayBuffer):
         Bootstrapped DQN fixes its masks, so each member trains on its own resample of the data.
     :param bootstrap_seed: seed of those draws; they use their own generator, so an ensemble does not
         change the episodes the main update samples.
+    :param burn_in: steps of the previous window replayed (without loss) at the start of a
+        continuation window, for recurrent agents (0: none); below ``max_episode_length``.
+    :param demo_threshold: share of a slot's steps the expert must have chosen for the slot to be a
+        demonstration, in ``(0, 1]``.
     """
 
     def __init__(
@@ -70,6 +84,8 @@ class EpisodeReplayBuffer(ReplayBuffer):
         handle_timeout_termination: bool = True,
         n_bootstrap: int = 0,
         bootstrap_seed: int | None = None,
+        burn_in: int = 0,
+        demo_threshold: float = 0.5,
     ) -> None:
         BaseBuffer.__init__(self, buffer_size, observation_space, action_space, device, n_envs=n_envs)
         if optimize_memory_usage:
@@ -80,13 +96,21 @@ class EpisodeReplayBuffer(ReplayBuffer):
             )
         if max_episode_length < 1:
             raise ValueError(f"max_episode_length must be >= 1, got {max_episode_length}.")
+        if int(burn_in) != burn_in or not 0 <= burn_in < max_episode_length:
+            raise ValueError(
+                f"burn_in must be an integer in [0, max_episode_length) = [0, {max_episode_length}), got {burn_in}. "
+                "Fix: a burn-in shorter than the window, e.g. a quarter of it."
+            )
         self.max_episode_length = int(max_episode_length)
+        self.burn_in = int(burn_in)
+        self.demo_threshold = 0.5
+        self.set_demo_threshold(demo_threshold)
         self.n_episodes = max(buffer_size // self.max_episode_length, 1)
         self.handle_timeout_termination = handle_timeout_termination
         n_agents, obs_dim = observation_space["obs"].shape
         n_actions = observation_space["action_mask"].shape[1]
         state_dim = observation_space["state"].shape[0]
-        E, L = self.n_episodes, self.max_episode_length
+        E, L = self.n_episodes, self.max_episode_length + self.burn_in  # slot steps: burn-in, then the window
         self.obs = np.zeros((E, L + 1, n_agents, obs_dim), dtype=np.float32)
         self.state = np.zeros((E, L + 1, state_dim), dtype=np.float32)
         self.action_mask = np.zeros((E, L + 1, n_agents, n_actions), dtype=bool)
@@ -95,15 +119,16 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.terminated = np.zeros((E, L), dtype=np.float32)
         self.expert = np.zeros((E, L), dtype=np.float32)
         self.labels = np.full((E, L, n_agents), -1, dtype=np.int64)
-        self.lengths = np.zeros(E, dtype=np.int64)  # filled steps per slot
+        self.lengths = np.zeros(E, dtype=np.int64)  # steps written per slot (burn-in included)
+        self.burn = np.zeros(E, dtype=np.int64)  # leading burn-in steps per slot (not learnt from)
+        self.expert_steps = np.zeros(E, dtype=np.int64)  # expert-chosen steps per slot (burn-in excluded)
         if n_bootstrap < 0:
             raise ValueError(f"n_bootstrap must be >= 0, got {n_bootstrap}.")
         self.n_bootstrap = int(n_bootstrap)
         self.bootstrap = np.ones((E, n_bootstrap), dtype=np.float32) if n_bootstrap else None
         self._bootstrap_rng = np.random.default_rng(bootstrap_seed)
-        self.has_expert = np.zeros(E, dtype=bool)  # the slot's episode holds an expert step
-        # Demonstration handling (DQfD): a share of every minibatch from expert episodes, and slots of
-        # expert episodes kept from being overwritten while they hold at most protected_fraction of the buffer.
+        # Demonstration handling (DQfD): a share of every minibatch's transitions from demonstrations, and
+        # demonstration slots kept from being overwritten while they hold at most protected_fraction of the buffer.
         self.expert_share = 0.0
         self.protected_fraction = 0.0
         self.complete = np.zeros(E, dtype=bool)  # only finished slots are sampled
@@ -116,14 +141,39 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.pending_labels: np.ndarray | None = None
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        # Buffers pickled before demonstrations were tracked: no expert slot known, no share, no protection.
+        # Buffers pickled by earlier versions: derive what they did not store.
         self.__dict__.update(state)
-        if "has_expert" not in state:
-            self.has_expert = self.expert.any(axis=1) & self.complete
+        if "has_expert" not in state and "expert_steps" not in state:  # before demonstrations were tracked
             self.expert_share, self.protected_fraction = 0.0, 0.0
+        self.__dict__.pop("has_expert", None)  # (any expert step: replaced by the share rule)
         if "labels" not in state:
             self.labels = np.where(self.expert[..., None] > 0, self.actions, -1)
             self.pending_labels = None
+        if "expert_steps" not in state:
+            self.expert_steps = self.expert.sum(axis=1).astype(np.int64)
+            self.burn = np.zeros(self.n_episodes, dtype=np.int64)
+            self.burn_in, self.demo_threshold = 0, 0.5
+
+    def set_demo_threshold(self, value: float) -> None:
+        """Set the share of expert steps that makes a slot a demonstration (see the class docstring).
+
+        :param value: in ``(0, 1]``.
+        """
+        if not 0.0 < value <= 1.0:
+            raise ValueError(
+                f"demo_threshold must be in (0, 1], got {value}. Fix: e.g. 0.5 (a slot is a demonstration when the "
+                "expert chose at least half of its steps)."
+            )
+        self.demo_threshold = float(value)
+
+    def is_demo(self) -> np.ndarray:
+        """:return: ``(n_slots,)`` True for finished slots that are demonstrations."""
+        learnt = self.lengths - self.burn
+        return self.complete & (learnt > 0) & (self.expert_steps >= self.demo_threshold * learnt - 1e-9)
+
+    def discard_pending(self) -> None:
+        """Forget the expert flags and advice set for a step that will not be stored (the envs reset)."""
+        self.pending_expert, self.pending_labels = None, None
 
     # ----------------------------------------------------------------- writing
     def _advance(self) -> int:
@@ -138,7 +188,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         slot = self._advance()
         protected = getattr(self, "protected_fraction", 0.0)
         if protected > 0.0:
-            held = self.complete & self.has_expert
+            held = self.is_demo()
             cap = protected * self.n_episodes
             for _ in range(self.n_episodes - 1):
                 if not held[slot] or held.sum() > cap:
@@ -148,11 +198,12 @@ class EpisodeReplayBuffer(ReplayBuffer):
 
     def _open_slot(self, env: int) -> int:
         slot = self._next_free_slot()
-        self.has_expert[slot] = False
         if self.complete[slot]:
-            self._n_transitions -= int(self.lengths[slot])
+            self._n_transitions -= int(self.lengths[slot] - self.burn[slot])
         self.complete[slot] = False
         self.lengths[slot] = 0
+        self.burn[slot] = 0
+        self.expert_steps[slot] = 0
         if self.bootstrap is not None:
             # Poisson(1) counts: the online version of resampling with replacement (Oza & Russell 2001).
             self.bootstrap[slot] = self._bootstrap_rng.poisson(1.0, self.n_bootstrap)
@@ -184,9 +235,10 @@ class EpisodeReplayBuffer(ReplayBuffer):
         """
         action = np.asarray(action).reshape(self.n_envs, -1)
         expert = self.pending_expert if self.pending_expert is not None else np.zeros(self.n_envs, dtype=bool)
+        expert = np.asarray(expert, dtype=bool).reshape(self.n_envs)
         labels = getattr(self, "pending_labels", None)
         labels = np.full(action.shape, -1, dtype=np.int64) if labels is None else np.asarray(labels, dtype=np.int64)
-        self.pending_expert, self.pending_labels = None, None
+        self.discard_pending()
         done = np.asarray(done, dtype=bool).reshape(self.n_envs)
         for env in np.flatnonzero(self._slot < 0):
             self._open_slot(env)
@@ -203,19 +255,31 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.terminated[slots, t] = done & ~timeout
         self.expert[slots, t] = expert
         self.labels[slots, t] = np.where(expert[:, None], action, labels)  # an expert's own action is its label
-        self.has_expert[slots[expert]] = True
+        np.add.at(self.expert_steps, slots, expert.astype(np.int64))
         self._write_obs(slots, t + 1, next_obs, np.arange(self.n_envs))
         self._step = t + 1
         self.lengths[slots] = t + 1
-        for env in np.flatnonzero(done | (t + 1 == self.max_episode_length)):
-            self.complete[slots[env]] = True
-            self._n_transitions += int(t[env] + 1)
+        for env in np.flatnonzero(done | (t + 1 - self.burn[slots] == self.max_episode_length)):
+            slot = int(slots[env])
+            self.complete[slot] = True
+            self._n_transitions += int(t[env] + 1 - self.burn[slot])
             if done[env]:
                 self._slot[env] = -1
             else:
-                # Episode goes on past the slot length: continue in a new slot from next_obs.
-                new_slot = self._open_slot(env)
-                self._write_obs(np.array([new_slot]), np.array([0]), next_obs, np.array([env]))
+                # The episode goes on past the window: continue in a new slot from next_obs.
+                self._continue_in_new_slot(env, slot, next_obs)
+
+    def _continue_in_new_slot(self, env: int, previous: int, next_obs: dict[str, np.ndarray]) -> None:
+        """Open the next window of ``env``'s episode, its first ``burn_in`` steps copied from ``previous``."""
+        end = int(self.lengths[previous])
+        new = self._open_slot(env)
+        b = min(self.burn_in, end)
+        if b:
+            steps = slice(end - b, end)
+            for name in ("obs", "state", "action_mask", "actions", "rewards", "terminated", "expert", "labels"):
+                getattr(self, name)[new, :b] = getattr(self, name)[previous, steps]
+            self.burn[new] = self.lengths[new] = self._step[env] = b
+        self._write_obs(np.array([new]), np.array([b]), next_obs, np.array([env]))
 
     def _write_obs(self, slots: np.ndarray, t: np.ndarray, obs: dict[str, np.ndarray], envs: np.ndarray) -> None:
         self.obs[slots, t] = obs["obs"][envs]
@@ -231,12 +295,13 @@ class EpisodeReplayBuffer(ReplayBuffer):
         steps. The steps already stored stay, as an episode cut by a time limit (sampled, and its
         last step bootstraps from its next observation); a slot with no step yet is dropped.
         """
-        for env in np.flatnonzero((self._slot >= 0) & (self._step > 0)):
+        for env in np.flatnonzero((self._slot >= 0) & (self._step > self.burn[np.maximum(self._slot, 0)])):
             slot = self._slot[env]
             self.complete[slot] = True
-            self._n_transitions += int(self.lengths[slot])
+            self._n_transitions += int(self.lengths[slot] - self.burn[slot])
         self._slot[:] = -1
         self._step[:] = 0
+        self.discard_pending()  # a step chosen before the reset is never stored
 
     # ----------------------------------------------------------------- reading
     def size(self) -> int:
@@ -244,37 +309,46 @@ class EpisodeReplayBuffer(ReplayBuffer):
         return self._n_transitions
 
     def n_complete(self) -> int:
-        """Number of finished episodes held."""
+        """Number of finished slots (episodes or windows) held."""
         return int(self.complete.sum())
 
+    def n_demos(self) -> int:
+        """Number of finished slots that are demonstrations."""
+        return int(self.is_demo().sum())
+
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
-        """Sample ``batch_size`` finished episodes uniformly (with replacement if fewer are held).
+        """Sample ``batch_size`` finished slots uniformly (with replacement if fewer are held).
 
-        With ``expert_share > 0``, ``round(expert_share * batch_size)`` of them are drawn from the
-        finished episodes that hold expert steps (while there are any), the rest from all.
+        With ``expert_share > 0`` (and both demonstrations and other slots held), demonstrations
+        make up ``expert_share`` of the minibatch's transitions in expectation: ``n`` slots are
+        drawn from the demonstrations and the rest from the other slots, with ``n`` chosen from the
+        two groups' mean lengths (demonstrations are often shorter: an expert finishes sooner).
 
-        :param batch_size: number of episodes.
+        :param batch_size: number of slots.
         :param env: unused (VecNormalize is not supported for Dict team observations).
-        :return: the padded batch, cut to its longest episode.
+        :return: the padded batch, cut to its longest slot.
         """
         candidates = np.flatnonzero(self.complete)
         if candidates.size == 0:
             raise RuntimeError("The replay buffer holds no finished episode yet. Fix: raise learning_starts.")
-        n_expert = 0
-        if getattr(self, "expert_share", 0.0) > 0.0:
-            demos = np.flatnonzero(self.complete & self.has_expert)
-            if demos.size:
-                n_expert = int(round(self.expert_share * batch_size))
-        parts = []
-        if n_expert:
-            parts.append(np.random.choice(demos, size=n_expert, replace=demos.size < n_expert))
-        rest = batch_size - n_expert
-        parts.append(np.random.choice(candidates, size=rest, replace=candidates.size < rest))
-        return self._get_samples(np.concatenate(parts))
+        share = getattr(self, "expert_share", 0.0)
+        if share > 0.0:
+            demo = self.is_demo()
+            demos, others = np.flatnonzero(demo), np.flatnonzero(self.complete & ~demo)
+            if demos.size and others.size:
+                learnt = self.lengths - self.burn
+                n_demo = _demo_count(share, batch_size, float(learnt[demos].mean()), float(learnt[others].mean()))
+                parts = [
+                    np.random.choice(demos, size=n_demo, replace=demos.size < n_demo),
+                    np.random.choice(others, size=batch_size - n_demo, replace=others.size < batch_size - n_demo),
+                ]
+                return self._get_samples(np.concatenate(parts))
+        return self._get_samples(np.random.choice(candidates, size=batch_size, replace=candidates.size < batch_size))
 
     def _get_samples(self, batch_inds: np.ndarray, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
         T = int(self.lengths[batch_inds].max())
-        filled = (np.arange(T)[None, :] < self.lengths[batch_inds][:, None]).astype(np.float32)
+        steps = np.arange(T)[None, :]
+        filled = ((steps < self.lengths[batch_inds][:, None]) & (steps >= self.burn[batch_inds][:, None])).astype(np.float32)
         to = self.to_torch
         return EpisodeBatch(
             obs=to(self.obs[batch_inds, : T + 1]),
@@ -294,8 +368,18 @@ class EpisodeReplayBuffer(ReplayBuffer):
         """Empty the buffer."""
         super().reset()
         self.complete[:] = False
-        self.has_expert[:] = False
         self.lengths[:] = 0
+        self.burn[:] = 0
+        self.expert_steps[:] = 0
         self._slot[:] = -1
         self._step[:] = 0
         self._n_transitions = 0
+
+
+def _demo_count(share: float, batch_size: int, demo_length: float, other_length: float) -> int:
+    """Demonstration slots in a minibatch of ``batch_size`` so that their transitions make up ``share`` of it.
+
+    Solves ``n * Ld / (n * Ld + (B - n) * Lo) = share`` for ``n`` (rounded, within ``[0, B]``).
+    """
+    n = share * batch_size * other_length / max(share * other_length + (1.0 - share) * demo_length, 1e-9)
+    return int(min(max(round(n), 0), batch_size))

@@ -40,9 +40,12 @@ class ExpertExplorationCallback(BaseCallback):
 
     Transitions the expert chose are stored with ``replay_buffer.expert = 1``. While the callback
     trains, QMIX can add DQfD's large-margin loss on them (``expert_margin``, a weight or a
-    schedule) and draw a fixed share of every minibatch from episodes that hold expert steps
+    schedule) and draw a fixed share of every minibatch's transitions from *demonstrations*
     (``expert_batch_share``), whose slots are kept from being overwritten up to
-    ``protected_fraction`` of the buffer (Hester et al. 2018). The callback installs QMIX's
+    ``protected_fraction`` of the buffer (Hester et al. 2018). A stored episode (or window of a
+    long one) is a demonstration when the expert chose at least ``demo_threshold`` of its steps:
+    the warm-up's expert episodes and the jump-start prefixes are, a learner's episode with
+    gated expert steps is not (its expert steps still carry the margin loss). The callback installs QMIX's
     ``expert_hook`` when training starts and removes it (and its settings) when training ends;
     evaluation (``model.predict``, e.g. in an ``EvalCallback``) never asks the expert.
 
@@ -73,8 +76,9 @@ class ExpertExplorationCallback(BaseCallback):
         units (an absolute 1 on Q values in the hundreds asks the expert at every step: the paper's
         bug). The running quantile starts at the quantile of the last ``window`` uncertainties seen
         when warm-up ends and then follows the Robbins-Monro update
-        ``log t += adapt_rate * (1[u > t] - p)`` per free env and step, which tracks uncertainties
-        that grow or shrink as the ensemble trains (a fixed window quantile lags behind them).
+        ``log t += adapt_rate * sqrt(n) * (share of the n free envs with u > t - p)`` once per
+        vector step (the same noise at 1 or 64 envs), which tracks uncertainties that grow or
+        shrink as the ensemble trains (a fixed window quantile lags behind them).
     :param target_query_rate: fraction of free env steps the adaptive threshold aims to hand to the expert.
     :param max_query_fraction: hard budget of gated queries, counted from the end of warm-up:
         ``n_gated_queries <= max_query_fraction * (steps since warm-up)`` at every step; the most
@@ -102,10 +106,12 @@ class ExpertExplorationCallback(BaseCallback):
     :param expert_margin_gap: the margin ``l(a_E, a)`` of that loss (DQfD: 0.8), as ``QMIX(expert_margin_gap=)``.
     :param expert_margin_decay: anneal a float ``expert_margin`` linearly to 0 over this fraction of
         training (``None``: constant), the YAML-friendly form of a schedule.
-    :param expert_batch_share: fraction of every minibatch drawn from episodes that hold expert
-        steps (``None``: none reserved, episodes drawn uniformly).
-    :param protected_fraction: share of the buffer's slots that episodes with expert steps may hold
-        without being overwritten (0: a plain FIFO).
+    :param expert_batch_share: fraction of every minibatch's transitions drawn from demonstrations
+        (``None``: none reserved, episodes drawn uniformly).
+    :param protected_fraction: share of the buffer's slots that demonstrations may hold without
+        being overwritten (0: a plain FIFO).
+    :param demo_threshold: share of a stored episode's (or window's) steps the expert must have
+        chosen for it to count as a demonstration, in ``(0, 1]``.
     :param planner_timeout: seconds a planner call may take (``None``: no limit). A call that takes
         longer counts as a failure; it runs on in a worker thread, and while it does the expert is
         treated as unavailable (failures) rather than queued.
@@ -141,6 +147,7 @@ class ExpertExplorationCallback(BaseCallback):
         expert_margin_decay: float | None = None,
         expert_batch_share: float | None = 0.25,
         protected_fraction: float = 0.25,
+        demo_threshold: float = 0.5,
         planner_timeout: float | None = None,
         window: int = 2_000,
         adapt_rate: float = 0.1,
@@ -166,6 +173,7 @@ class ExpertExplorationCallback(BaseCallback):
         _check_fraction("warmup_expert_fraction", warmup_expert_fraction)
         _check_fraction("jump_start_fraction", jump_start_fraction, open_low=True)
         _check_fraction("protected_fraction", protected_fraction)
+        _check_fraction("demo_threshold", demo_threshold, open_low=True)
         _check_fraction("advice_fraction", advice_fraction)
         if expert_batch_share is not None:
             _check_fraction("expert_batch_share", expert_batch_share)
@@ -207,6 +215,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.expert_margin_decay = expert_margin_decay
         self.expert_batch_share = expert_batch_share
         self.protected_fraction = float(protected_fraction)
+        self.demo_threshold = float(demo_threshold)
         self.planner_timeout = planner_timeout
         self.window = int(window)
         self.adapt_rate = float(adapt_rate)
@@ -267,12 +276,14 @@ class ExpertExplorationCallback(BaseCallback):
             expert_margin_gap=model.expert_margin_gap,
             expert_share=getattr(buffer, "expert_share", 0.0),
             protected_fraction=getattr(buffer, "protected_fraction", 0.0),
+            demo_threshold=getattr(buffer, "demo_threshold", 0.5),
         )
         model.expert_margin_gap = self.expert_margin_gap
         self._set_margin()
         if self.expert_batch_share is not None:
             buffer.expert_share = self.expert_batch_share
         buffer.protected_fraction = self.protected_fraction
+        buffer.set_demo_threshold(self.demo_threshold)
         if self.seed is None and model.seed is not None:
             self._rng = np.random.default_rng(model.seed)
         self._reset_envs(model.n_envs)
@@ -308,8 +319,9 @@ class ExpertExplorationCallback(BaseCallback):
             model.expert_margin, model.expert_margin_gap = self._saved["expert_margin"], self._saved["expert_margin_gap"]
             model.replay_buffer.expert_share = self._saved["expert_share"]
             model.replay_buffer.protected_fraction = self._saved["protected_fraction"]
+            model.replay_buffer.set_demo_threshold(self._saved["demo_threshold"])
             self._saved = None
-        model.replay_buffer.pending_expert = None  # a step cut short by another callback is never stored
+        model.replay_buffer.discard_pending()  # a step cut short by another callback is never stored
         if self._record_file is not None:
             self._record_file.close()
             self._record_file = None
@@ -572,6 +584,8 @@ class ExpertExplorationCallback(BaseCallback):
         if self.max_queries is None:
             return forced, continuing, new
         left = max(self.max_queries - self.n_queries - self.n_advice, 0)
+        assert self._plan_left is not None
+        self._plan_left[continuing[left:]] = 0  # a plan cut by the budget ends: it never resumes later
         continuing = continuing[:left]
         new = new[: left - continuing.size]
         forced = forced[: left - continuing.size - new.size]
@@ -610,9 +624,16 @@ class ExpertExplorationCallback(BaseCallback):
         return math.exp(self._log_threshold)
 
     def _adapt(self, n_crossed: int, n_free: int) -> None:
-        """Robbins-Monro step of the adaptive threshold towards the ``1 - p`` quantile (in log units)."""
+        """Robbins-Monro step of the adaptive threshold towards the ``1 - p`` quantile (in log units).
+
+        One step per vector step on the *share* ``c / n`` of the ``n`` free envs that crossed,
+        scaled by ``sqrt(n)``: the step's noise (the share's std is ``sqrt(p (1 - p) / n)``) is then
+        that of one env's step whatever ``n_envs``, so the gate picks as selectively at 1 or 64
+        envs, while it follows drifting uncertainties faster with more envs. (A sum over envs,
+        ``c - p n``, jumps ``sqrt(n)`` times further and lets a batch of 64 envs pick nearly at random.)
+        """
         if self._log_threshold is not None and n_free:
-            self._log_threshold += self.adapt_rate * (n_crossed - self._crossing_rate * n_free)
+            self._log_threshold += self.adapt_rate * math.sqrt(n_free) * (n_crossed / n_free - self._crossing_rate)
 
     def _fail(self, count: int, reason: str) -> None:
         self.n_failures += count

@@ -193,7 +193,7 @@ def _train(job: RunJob) -> dict[str, Any]:
         model.num_timesteps = checkpoint.num_timesteps  # the step after the boundary was not stored: take it again
         if checkpoint.buffer_path is not None:
             model.load_replay_buffer(checkpoint.buffer_path)
-            model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
+            model.replay_buffer.discard_pending()  # set by the expert for a step that was never stored
             model.replay_buffer.end_open_episodes()  # the envs restart: no episode goes on across the resume
         if expert is not None:
             expert.load_state_dict(state.get("expert", {}))

@@ -43,6 +43,7 @@ SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
 ExpertHook = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 DEFAULT_EPISODE_LENGTH = 100  # slot length when the env declares no time limit
+MAX_DEFAULT_SEQUENCE = 100  # longer episodes are learnt from as windows of this many steps by default
 DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when QMIX builds VecSimpleSpread from a name
 
 
@@ -91,9 +92,11 @@ class QMIX(OffPolicyAlgorithm):
     :param batch_size: episodes per minibatch (EPyMARL: 32).
     :param tau: target update coefficient applied every ``target_update_interval`` steps (1: hard copy).
     :param gamma: discount factor.
-    :param train_freq: train every ``train_freq`` steps, or ``(n, "episode")``. With several envs an
-        episode unit means ``n * max_episode_length`` vector steps and ``gradient_steps * n_envs``
-        updates, which keeps the update-to-data ratio of one env.
+    :param train_freq: train every ``train_freq`` steps, or ``(n, "episode")``: every ``n`` stored
+        sequences (an episode, or a window of a longer one). With several envs, or episodes cut
+        into windows, an episode unit means ``n * sequence_length`` vector steps and
+        ``gradient_steps * n_envs`` updates, which keeps the update-to-data ratio of one env: the
+        number of updates follows env steps (one per ``sequence_length`` env steps by default).
     :param gradient_steps: gradient steps after each rollout (-1: as many as env steps collected).
     :param target_update_interval: env steps between target updates.
     :param exploration_fraction: fraction of training over which epsilon decays.
@@ -123,7 +126,14 @@ class QMIX(OffPolicyAlgorithm):
         :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` sets it while it trains.
     :param expert_margin_gap: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
         utilities are trained in (rewards divided by their running std when ``normalize_reward``).
-    :param max_episode_length: buffer slot length; read from the env's time limit when ``None``.
+    :param max_episode_length: the env's episode length; read from its time limit when ``None``.
+    :param sequence_length: steps per stored sequence. Episodes longer than this are stored and
+        learnt from as consecutive windows of this length, each bootstrapping from the next one's
+        first state (``None``: the episode length, at most 100). Minibatches are ``batch_size``
+        sequences, so a 500-step RWARE episode costs a fifth of a whole-episode update per window.
+    :param burn_in: steps of the previous window that a recurrent agent replays, without loss, to
+        warm its hidden state up at the start of a window (R2D2's burn-in; ``None``: a quarter of
+        ``sequence_length`` for recurrent policies when episodes are cut into windows, else 0).
     :param n_envs: number of envs when ``env`` is a name (an error otherwise: a built env has its own
         count); default 8 for the vectorized simple_spread, else 1.
     :param env_kwargs: keyword arguments for the env when ``env`` is a name (an error otherwise).
@@ -175,6 +185,8 @@ class QMIX(OffPolicyAlgorithm):
         expert_margin: float = 0.0,
         expert_margin_gap: float = 0.8,
         max_episode_length: int | None = None,
+        sequence_length: int | None = None,
+        burn_in: int | None = None,
         n_envs: int | None = None,
         env_kwargs: dict[str, Any] | None = None,
         vectorized: bool | None = None,
@@ -253,6 +265,11 @@ class QMIX(OffPolicyAlgorithm):
         self.expert_hook: ExpertHook | None = None
         self.last_uncertainty: np.ndarray | None = None  # (n_envs,) ensemble std at the last acting step
         self.max_episode_length = max_episode_length
+        for name, value, low in (("sequence_length", sequence_length, 1), ("burn_in", burn_in, 0)):
+            if value is not None and (int(value) != value or value < low):
+                raise ValueError(f"{name} must be an integer >= {low} or None, got {value}.")
+        self.sequence_length = sequence_length
+        self.burn_in = burn_in
         self.exploration_rate = exploration_initial_eps
         self._n_calls = 0
         self.agent_names: list[str] | None = None
@@ -329,7 +346,9 @@ class QMIX(OffPolicyAlgorithm):
             layout = self._env_attr("entity_layout")
             if layout is not None:
                 self.policy_kwargs["entity_layout"] = layout
-        self.replay_buffer_kwargs.setdefault("max_episode_length", self.max_episode_length)
+        self._setup_sequences()
+        self.replay_buffer_kwargs.setdefault("max_episode_length", self.sequence_length)
+        self.replay_buffer_kwargs.setdefault("burn_in", self.burn_in)
         if self.ensemble_size > 1:
             self.replay_buffer_kwargs.setdefault("n_bootstrap", self.ensemble_size)
             self.replay_buffer_kwargs.setdefault("bootstrap_seed", self.seed)
@@ -343,6 +362,22 @@ class QMIX(OffPolicyAlgorithm):
         if getattr(self, "reward_rms", None) is None:  # a loaded model keeps its saved reward statistics
             self.reward_rms = RunningMeanStd(shape=())
         self._hidden = None
+
+    def _setup_sequences(self) -> None:
+        """Resolve ``sequence_length`` and ``burn_in`` against the episode length and the policy."""
+        assert self.max_episode_length is not None
+        episode = int(self.max_episode_length)
+        if getattr(self, "sequence_length", None) is None:  # (also models saved before windows existed)
+            self.sequence_length = min(episode, MAX_DEFAULT_SEQUENCE)
+        self.sequence_length = int(self.sequence_length)
+        if getattr(self, "burn_in", None) is None:
+            cut = self.sequence_length < episode
+            self.burn_in = self.sequence_length // 4 if cut and issubclass(self.policy_class, RnnPolicy) else 0
+        if self.burn_in >= self.sequence_length:
+            raise ValueError(
+                f"burn_in ({self.burn_in}) must be below sequence_length ({self.sequence_length}). "
+                "Fix: a burn-in of about a quarter of the window, or a longer sequence_length."
+            )
 
     def _setup_ensemble(self) -> None:
         self.ensemble = None
@@ -370,11 +405,12 @@ class QMIX(OffPolicyAlgorithm):
             self.ensemble = MixerEnsemble(self.ensemble_size, policy.n_agents, policy.state_dim, **kwargs).to(self.device)
 
     def _convert_episodic_train_freq(self) -> None:
-        # SB3 cannot count episodes across several envs; express the same ratio in vector steps.
+        # SB3 cannot count episodes across several envs, nor windows of one: express the same ratio in
+        # vector steps, one sequence_length per stored sequence.
         assert isinstance(self.train_freq, TrainFreq)
-        if self.n_envs > 1 and self.train_freq.unit == TrainFrequencyUnit.EPISODE:
-            assert self.max_episode_length is not None
-            self.train_freq = TrainFreq(self.train_freq.frequency * self.max_episode_length, TrainFrequencyUnit.STEP)
+        windows = self.sequence_length < (self.max_episode_length or 0)
+        if (self.n_envs > 1 or windows) and self.train_freq.unit == TrainFrequencyUnit.EPISODE:
+            self.train_freq = TrainFreq(self.train_freq.frequency * self.sequence_length, TrainFrequencyUnit.STEP)
             if self.gradient_steps > 0:
                 self.gradient_steps *= self.n_envs
 
@@ -852,6 +888,5 @@ class QMIX(OffPolicyAlgorithm):
     def _end_episodes(self) -> None:
         """Close the buffer's open episodes and forget the acting hidden state (the envs are about to reset)."""
         if getattr(self, "replay_buffer", None) is not None:
-            self.replay_buffer.end_open_episodes()
-            self.replay_buffer.pending_expert = None
+            self.replay_buffer.end_open_episodes()  # (also drops the expert flags and advice of an unstored step)
         self._hidden = None  # _setup_learn starts recurrent agents from zeros

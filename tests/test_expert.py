@@ -226,7 +226,7 @@ def gate_selectivity(n_envs: int, env_steps: int = 24_000, p: float = 0.2, seed:
     """
     rng = np.random.default_rng(seed)
     model = qmix(ensemble_size=2, n_envs=n_envs, seed=seed)
-    cb = attached(model, ExpertExplorationCallback(ConstPlanner(), target_query_rate=p, warmup_steps=0, max_query_fraction=1.0))
+    attached(model, ExpertExplorationCallback(ConstPlanner(), target_query_rate=p, warmup_steps=0, max_query_fraction=1.0))
     top = np.exp(0.8416)  # the 1 - p quantile of lognormal(0, 1) at p = 0.2
     steps = env_steps // n_envs
     picks = hits = 0

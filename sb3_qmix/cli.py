@@ -34,8 +34,6 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
         if not action.option_strings and action.nargs not in ("?", "*"):
             return text  # a required positional has no default
         return f"{text} (default: %(default)s)"
-
-
 _REGISTERED: list[AddParser] = []
 
 

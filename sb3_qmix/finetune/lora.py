@@ -87,7 +87,9 @@ def record_prompt(prompt: PlanningPrompt | AllocationPrompt, record: dict[str, A
     :raises ValueError: if the record was written with another prompt format
     """
     n_agents = int(record["n_agents"])
-    instructions = prompt.instructions(n_agents, int(record.get("n_landmarks", n_agents)), int(record.get("n_actions", 5)))
+    instructions = prompt.instructions(
+        n_agents, int(record.get("n_landmarks", n_agents)), int(record.get("n_actions", 5))
+    )
     if not record["prompt"].startswith(instructions):
         raise ValueError(
             "A record's prompt does not start with this PlanningPrompt's instructions, so it was written with a "
@@ -359,11 +361,7 @@ def finetune_planner(
             raise ValueError(f"lora_layers must be in 1..{n_layers} (the model's layers), got {lora_layers}")
         layers["layers_to_transform"] = list(range(n_layers - lora_layers, n_layers))
     lora = peft.LoraConfig(
-        r=lora_r,
-        lora_alpha=lora_alpha,
-        lora_dropout=lora_dropout,
-        target_modules=target_modules,
-        task_type="CAUSAL_LM",
+        r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=target_modules, task_type="CAUSAL_LM",
         **layers,
     )
     model = peft.get_peft_model(planner.model, lora)  # injects LoRA layers into planner.model in place

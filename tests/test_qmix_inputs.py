@@ -117,3 +117,36 @@ def test_both_simple_spread_names_build_the_installed_mpe2_env(name):
     assert env.metadata["name"] == installed
     assert model.get_env().num_envs == 2, "the vectorized port for either name"
     assert model.policy.agent_net.layout[0] == ("self", 1, 4), "simple_spread's entity layout for either name"
+
+
+def test_a_pettingzoo_dict_of_another_team_size_is_refused():
+    model = QMIX("MlpPolicy", spread(n_agents=3), **FAST)
+    smaller = mpe2_module("simple_spread").parallel_env(N=2)
+    obs, _ = smaller.reset(seed=0)  # agent_0 and agent_1 exist in both teams, with 12 entries instead of 18
+    with pytest.raises(ValueError, match="agent_0's observation has 12 entries; this model was trained on 18"):
+        model.predict(obs)
+    same = mpe2_module("simple_spread").parallel_env(N=3)
+    actions, _ = model.predict(same.reset(seed=0)[0])
+    assert sorted(actions) == ["agent_0", "agent_1", "agent_2"]
+
+
+def test_set_env_with_another_team_names_the_agents():
+    model = QMIX("MlpPolicy", "simple_spread_v3", env_kwargs=dict(N=3), **FAST)
+    four = make_ma_vec_env("simple_spread_v3", n_envs=8, env_kwargs=dict(N=4), vectorized=True)
+    with pytest.raises(ValueError, match=r"not this model's \(3 agents of 18 observations"):
+        model.set_env(four)
+    model.set_env(make_ma_vec_env("simple_spread_v3", n_envs=8, env_kwargs=dict(N=3), vectorized=True))
+
+
+def test_a_model_built_by_name_records_its_env_through_save_and_load(tmp_path):
+    model = QMIX("MlpPolicy", "simple_spread_v3", env_kwargs=dict(N=2, max_cycles=10), **FAST)
+    model.save(tmp_path / "m.zip")
+    loaded = QMIX.load(tmp_path / "m.zip")
+    assert (loaded.env_name, loaded.env_kwargs) == ("simple_spread_v3", {"N": 2, "max_cycles": 10})
+    assert QMIX("MlpPolicy", spread(), **FAST).env_name is None, "a built env has no name to record"
+
+
+def test_learn_stops_at_its_budget_with_several_envs():
+    model = QMIX("MlpPolicy", "simple_spread_v3", n_envs=8, env_kwargs=dict(N=2, max_cycles=10), **FAST)
+    model.learn(1_004)  # train_freq is 10 vector steps (80 env steps): SB3 alone would collect 1,040
+    assert 1_004 <= model.num_timesteps < 1_004 + 8

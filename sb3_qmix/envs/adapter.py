@@ -228,6 +228,11 @@ class ParallelEnvAdapter(gym.Env):
         self.check_seeding = check_seeding
         self.ignores_seed: bool | None = None  # set by the first seeded reset when check_seeding
 
+    @property
+    def agent_obs_dims(self) -> list[int]:
+        """Each agent's flat observation length, before padding to ``obs_dim``."""
+        return list(self._obs_dims)
+
     # ------------------------------------------------------------------ helpers
     def _agent_obs(self, agent_index: int, raw: Any) -> tuple[np.ndarray, np.ndarray]:
         space = self._obs_spaces[agent_index]

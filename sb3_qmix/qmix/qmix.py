@@ -199,6 +199,10 @@ class QMIX(OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        #: the env's name and keyword arguments when it was given by name (saved with the model, so that
+        #: ``sb3-qmix eval`` and ``QMIX.load(path, env=model.env_name)`` find it again); else ``None``
+        self.env_name: str | None = env if isinstance(env, str) else None
+        self.env_kwargs: dict[str, Any] | None = dict(env_kwargs or {}) if isinstance(env, str) else None
         if isinstance(env, str):
             env = env_from_name(env, n_envs, seed, env_kwargs, vectorized)
         elif n_envs is not None or env_kwargs is not None or vectorized is not None:
@@ -342,6 +346,10 @@ class QMIX(OffPolicyAlgorithm):
                 self.max_episode_length = DEFAULT_EPISODE_LENGTH
         if self.agent_names is None:
             self.agent_names = self._env_attr("possible_agents")
+        if getattr(self, "agent_obs_dims", None) is None and self.env is not None:
+            dims = self._env_attr("agent_obs_dims")  # (ParallelEnvAdapter; the vectorized ports are homogeneous)
+            n_agents, obs_dim = self.observation_space["obs"].shape  # type: ignore[index]
+            self.agent_obs_dims = list(dims) if dims is not None else [int(obs_dim)] * int(n_agents)
         if issubclass(self.policy_class, AttnPolicy) and "entity_layout" not in self.policy_kwargs:
             layout = self._env_attr("entity_layout")
             if layout is not None:
@@ -769,14 +777,42 @@ class QMIX(OffPolicyAlgorithm):
         obs = np.zeros((n_agents, obs_dim), dtype=np.float32)
         mask = np.zeros((n_agents, n_actions), dtype=np.int8)
         every_action = np.ones(n_actions, dtype=np.int8)  # the model does not know each agent's own count
+        expected = getattr(self, "agent_obs_dims", None)
         for i, agent in enumerate(self.agent_names):
             if agent in agent_obs:
                 obs[i], mask[i] = unpack_agent_obs(agent_obs[agent], obs_dim, every_action)
+                raw = agent_obs[agent]
+                size = int(np.size(raw["observation"] if isinstance(raw, dict) and "observation" in raw else raw))
+                if expected is not None and size != expected[i]:
+                    raise ValueError(
+                        f"{agent}'s observation has {size} entries; this model was trained on {expected[i]} "
+                        f"({n_agents} agents {self.agent_names}). Fix: pass observations of the env the model was "
+                        "trained on (the same number of agents, e.g. simple_spread's N)."
+                    )
             else:  # an agent that left: only the no-op, as the adapter does
                 mask[i, NO_OP] = 1
         return {"obs": obs, "action_mask": mask, "present": set(agent_obs)}
 
     # ------------------------------------------------------------------ saving
+    def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
+        """SB3's ``set_env``, which first says when the env's team differs from the model's.
+
+        :param env: the new env (same team: agents, observation sizes, actions).
+        :param force_reset: reset the env before the next ``learn``.
+        :raises ValueError: when the agents, observation size or action count differ.
+        """
+        env = self._wrap_env(env, self.verbose)  # type: ignore[arg-type]
+        mine, theirs = self.observation_space, env.observation_space
+        if isinstance(theirs, spaces.Dict) and "obs" in theirs.spaces and isinstance(mine, spaces.Dict):
+            if theirs["obs"].shape != mine["obs"].shape or env.action_space != self.action_space:
+                n_agents, obs_dim = mine["obs"].shape  # type: ignore[misc]
+                raise ValueError(
+                    f"The env's team (observations {theirs['obs'].shape}, actions {env.action_space}) is not this "
+                    f"model's ({n_agents} agents of {obs_dim} observations, {self.action_space}). Fix: set an env "
+                    "with the same agents (e.g. the same N), or train a new model for this one."
+                )
+        super().set_env(env, force_reset)
+
     def _excluded_save_params(self) -> list[str]:
         # The hook is a callback's method: never pickled (the callback reinstalls it when training).
         return [*super()._excluded_save_params(), "_hidden", "expert_hook", "last_uncertainty"]
@@ -877,8 +913,14 @@ class QMIX(OffPolicyAlgorithm):
 
         SB3 asks the callback after ``env.step`` and before the transition is stored, so the envs
         are one step past ``_last_obs``: continuing those episodes would splice them. The envs are
-        reset by the next ``learn`` instead.
+        reset by the next ``learn`` instead. The last rollout of a ``learn`` call is cut to the
+        steps left (SB3 collects whole ``train_freq`` rounds and overshoots by up to one of them).
         """
+        freq = kwargs.get("train_freq")
+        if isinstance(freq, TrainFreq) and freq.unit == TrainFrequencyUnit.STEP:
+            left = -(-(self._total_timesteps - self.num_timesteps) // self.n_envs)  # vector steps, rounded up
+            if 0 < left < freq.frequency:
+                kwargs["train_freq"] = TrainFreq(left, TrainFrequencyUnit.STEP)
         rollout = super().collect_rollouts(*args, **kwargs)
         if not rollout.continue_training:
             self._end_episodes()

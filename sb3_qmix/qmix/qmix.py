@@ -803,14 +803,14 @@ class QMIX(OffPolicyAlgorithm):
         """
         env = self._wrap_env(env, self.verbose)  # type: ignore[arg-type]
         mine, theirs = self.observation_space, env.observation_space
-        if isinstance(theirs, spaces.Dict) and "obs" in theirs.spaces and isinstance(mine, spaces.Dict):
-            if theirs["obs"].shape != mine["obs"].shape or env.action_space != self.action_space:
-                n_agents, obs_dim = mine["obs"].shape  # type: ignore[misc]
-                raise ValueError(
-                    f"The env's team (observations {theirs['obs'].shape}, actions {env.action_space}) is not this "
-                    f"model's ({n_agents} agents of {obs_dim} observations, {self.action_space}). Fix: set an env "
-                    "with the same agents (e.g. the same N), or train a new model for this one."
-                )
+        team = isinstance(theirs, spaces.Dict) and "obs" in theirs.spaces and isinstance(mine, spaces.Dict)
+        if team and (theirs["obs"].shape != mine["obs"].shape or env.action_space != self.action_space):
+            n_agents, obs_dim = mine["obs"].shape  # type: ignore[index]
+            raise ValueError(
+                f"The env's team (observations {theirs['obs'].shape}, actions {env.action_space}) is not this "
+                f"model's ({n_agents} agents of {obs_dim} observations, {self.action_space}). Fix: set an env "
+                "with the same agents (e.g. the same N), or train a new model for this one."
+            )
         super().set_env(env, force_reset)
 
     def _excluded_save_params(self) -> list[str]:

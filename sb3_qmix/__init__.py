@@ -15,13 +15,13 @@ _EXPORTS = {
     "AttnPolicy": "sb3_qmix.qmix",
     "MlpPolicy": "sb3_qmix.qmix",
     "RnnPolicy": "sb3_qmix.qmix",
-    "ExpertExplorationCallback": "sb3_qmix.common.callbacks",
+    "ExpertExplorationCallback": "sb3_qmix.expert",
     "ParallelEnvAdapter": "sb3_qmix.envs",
     "make_ma_vec_env": "sb3_qmix.envs",
 }
 
 if TYPE_CHECKING:
-    from sb3_qmix.common.callbacks import ExpertExplorationCallback
+    from sb3_qmix.expert import ExpertExplorationCallback
     from sb3_qmix.envs import ParallelEnvAdapter, make_ma_vec_env
     from sb3_qmix.qmix import QMIX, AttnPolicy, MlpPolicy, RnnPolicy
 

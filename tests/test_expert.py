@@ -211,9 +211,9 @@ def test_state_dict_carries_counters_and_the_adaptive_threshold_over():
     resumed = attached(qmix(ensemble_size=2, n_envs=8, seed=1), ExpertExplorationCallback(ConstPlanner(), **kwargs))
     resumed.load_state_dict(state)
     assert (resumed.n_steps, resumed.n_queries) == (first.n_steps, first.n_queries) and first.n_queries > 0
-    assert resumed._current_threshold() == pytest.approx(first._current_threshold())
+    assert resumed.gate.current() == pytest.approx(first.gate.current())
     fresh = attached(qmix(ensemble_size=2, n_envs=8, seed=1), ExpertExplorationCallback(ConstPlanner(), **kwargs))
-    assert fresh._current_threshold() == np.inf, "without the state a resumed run starts its threshold again"
+    assert fresh.gate.current() == np.inf, "without the state a resumed run starts its threshold again"
     # the resumed one asks the expert at the target rate from its first step on
     flags = [drive(resumed.model, 5.0 * rng.lognormal(0.0, 0.5, size=8)) for _ in range(100)]
     assert 0.05 < np.mean(flags) < 0.2
@@ -260,7 +260,7 @@ def test_a_plan_cut_by_max_queries_does_not_resume_later():
     )
     assert drive(model, np.ones(1)).all() and drive(model, np.zeros(1)).all()  # a plan of 5: steps 1 and 2
     assert not drive(model, np.zeros(1)).any() and cb._plan_left[0] == 0, "the budget ends the plan"
-    cb.max_queries = 10  # (a budget raised later, e.g. by a resumed run with a larger cap)
+    cb.budget.max_queries = 10  # (a budget raised later, e.g. by a resumed run with a larger cap)
     assert not drive(model, np.zeros(1)).any(), "the cut plan does not come back"
 
 

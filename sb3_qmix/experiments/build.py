@@ -9,7 +9,7 @@ from typing import Any
 
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_qmix.common.callbacks import ExpertExplorationCallback
+from sb3_qmix.expert import ExpertExplorationCallback
 from sb3_qmix.envs.make import make_ma_vec_env
 from sb3_qmix.experiments.config import PLANNERS, ConfigError, ExperimentConfig, ExpertSettings
 from sb3_qmix.qmix import QMIX
@@ -107,7 +107,7 @@ def make_planner(expert: ExpertSettings, seed: int | None = None, env: Any = Non
 
 
 def make_expert_callback(config: ExperimentConfig, verbose: int = 0) -> ExpertExplorationCallback | None:
-    """Build the config's :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` (``None`` without an expert).
+    """Build the config's :class:`~sb3_qmix.expert.ExpertExplorationCallback` (``None`` without an expert).
 
     :param config: the config.
     :param verbose: the callback's verbosity.

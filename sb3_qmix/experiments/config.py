@@ -420,7 +420,7 @@ def _settings(cls: type, value: Any, file: str, where: str) -> Any:
 
 
 def _expert_settings(raw: dict[str, Any], file: str) -> ExpertSettings:
-    from sb3_qmix.common.callbacks import ExpertExplorationCallback
+    from sb3_qmix.expert import ExpertExplorationCallback
 
     callback_params = signature_params(ExpertExplorationCallback.__init__, _EXPERT_EXCLUDED)
     allowed = ["planner", "planner_kwargs", *callback_params]

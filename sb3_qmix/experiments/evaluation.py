@@ -72,7 +72,7 @@ class EvalCurveCallback(BaseCallback):
     :param csv_path: the CSV file (``None``: logger only).
     :param eval_seed: re-seed ``eval_env`` with it before each evaluation, so each one meets the same
         initial states (``None``: let the env's episodes run on).
-    :param expert_callback: an :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` whose query
+    :param expert_callback: an :class:`~sb3_qmix.expert.ExpertExplorationCallback` whose query
         rate so far goes into each row.
     :param deterministic: greedy actions.
     :param wall_time_offset: seconds already spent before this ``learn`` call (a resumed run).

@@ -2,7 +2,7 @@
 
 :class:`UncertaintyGatedPolicy` acts like the model except in envs where the ensemble's
 uncertainty (``model.predict_uncertainty``) exceeds a fixed threshold: there the expert planner
-chooses the joint action, as :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` does
+chooses the joint action, as :class:`~sb3_qmix.expert.ExpertExplorationCallback` does
 while training. :func:`record_episode_gif` plays one episode of the PettingZoo env built with
 ``render_mode="rgb_array"`` (mpe2's envs, and RWARE and LBF through
 :class:`~sb3_qmix.envs.gymma.GymmaParallelEnv`) and writes its frames to a GIF with Pillow, each

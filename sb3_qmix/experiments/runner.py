@@ -123,7 +123,7 @@ def _write_json(data: Any, path: Path) -> None:
 
 def _expert_counters() -> tuple[str, ...]:
     """The expert's counters a result.json reports (its adaptive-threshold state stays in the checkpoints)."""
-    from sb3_qmix.common.callbacks import ExpertExplorationCallback
+    from sb3_qmix.expert import ExpertExplorationCallback
 
     return (*ExpertExplorationCallback.COUNTERS, "planner_seconds")
 

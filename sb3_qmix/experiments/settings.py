@@ -57,7 +57,7 @@ class CheckpointSettings:
 
 @dataclass
 class ExpertSettings:
-    """An expert planner and the :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` around it.
+    """An expert planner and the :class:`~sb3_qmix.expert.ExpertExplorationCallback` around it.
 
     :param planner: one of ``PLANNERS`` (``astar``, ``hungarian``, ``random``, ``llm``, ``openai``, ``rware``, ``lbf``).
     :param planner_kwargs: keyword arguments of the planner class (for ``llm``: ``model``, ``adapter``, ...).

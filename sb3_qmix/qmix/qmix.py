@@ -123,7 +123,7 @@ class QMIX(OffPolicyAlgorithm):
     :param expert_margin: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
         agent utilities of steps whose expert joint action ``a_E`` is known (the expert played it, or
         advised it on the learner's own step), ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` (0: off).
-        :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` sets it while it trains.
+        :class:`~sb3_qmix.expert.ExpertExplorationCallback` sets it while it trains.
     :param expert_margin_gap: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
         utilities are trained in (rewards divided by their running std when ``normalize_reward``).
     :param max_episode_length: the env's episode length; read from its time limit when ``None``.
@@ -447,7 +447,7 @@ class QMIX(OffPolicyAlgorithm):
 
         With an ensemble, ``last_uncertainty`` is updated from the same forward pass. With an
         ``expert_hook`` (like ``action_noise``, an exploration hook; an
-        :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` installs one), the hook gets
+        :class:`~sb3_qmix.expert.ExpertExplorationCallback` installs one), the hook gets
         ``(observation, actions, uncertainty)`` and returns the joint actions to execute and a
         ``(n_envs,)`` bool of the envs whose actions came from the expert; the flags are stored
         with the transition (``replay_buffer.expert``).

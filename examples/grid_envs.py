@@ -38,9 +38,9 @@ def main(argv: list[str] | None = None) -> None:
     rware = make_ma_vec_env("rware:rware-tiny-2ag-v2", seed=args.seed, env_kwargs=dict(max_steps=args.rware_steps))
     lbf = make_ma_vec_env("lbforaging:Foraging-8x8-2p-2f-coop-v3", seed=args.seed)
     for name, env in (("rware", rware), ("lbf", lbf)):
-        adapter = env.envs[0].env
-        print(f"{name}: obs {adapter.observation_space['obs'].shape}, state {adapter.observation_space['state'].shape}, "
-              f"{adapter.n_actions} actions, episode limit {adapter.max_episode_length}")  # fmt: skip
+        space = env.observation_space  # RWARE's is the batched port VecRware, LBF's a DummyVecEnv of adapters
+        print(f"{name}: obs {space['obs'].shape}, state {space['state'].shape}, "
+              f"{env.get_attr('n_actions')[0]} actions, episode limit {env.get_attr('max_episode_length')[0]}")  # fmt: skip
 
     total, steps = play(rware, RwarePlanner(rware))
     print(f"RwarePlanner: {total:.0f} deliveries in {steps} steps")

@@ -34,7 +34,7 @@ def _run_to_end(adapter: ParallelEnvAdapter, seed: int = 0) -> tuple[int, bool, 
 
 
 def test_rware_builds_by_module_and_gym_id_with_env_kwargs():
-    vec = make_ma_vec_env(RWARE, n_envs=2, seed=0, env_kwargs=dict(max_steps=30))
+    vec = make_ma_vec_env(RWARE, n_envs=2, seed=0, env_kwargs=dict(max_steps=30), vectorized=False)
     adapter = vec.envs[0].env
     assert adapter.n_agents == 2 and adapter.n_actions == 5
     assert adapter.observation_space["obs"].shape == (2, 71)

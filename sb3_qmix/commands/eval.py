@@ -113,7 +113,8 @@ def run(args: argparse.Namespace) -> int:
     if is_simple_spread(env_name):
         env_kwargs["N"] = args.n_agents or env_kwargs.get("N", n_agents)
     try:
-        env = make_ma_vec_env(env_name, n_envs=1, seed=args.seed, env_kwargs=env_kwargs)
+        # the env itself, never a batched port (it also renders)
+        env = make_ma_vec_env(env_name, n_envs=1, seed=args.seed, env_kwargs=env_kwargs, vectorized=False)
     except (ValueError, TypeError) as exc:
         return fail(str(exc))
     env_space: Any = env.observation_space

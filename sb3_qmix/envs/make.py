@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -14,6 +15,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.gymma import gymma_factory
 from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, mpe2_names, resolve_mpe2_name
+from sb3_qmix.envs.vec_rware import VecRware, rware_port_kwargs, rware_port_problem
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
 EnvSpec = str | Callable[..., ParallelEnv] | ParallelEnv
@@ -101,6 +103,24 @@ def make_parallel_env(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) ->
     return parallel
 
 
+def has_vectorized_port(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) -> bool:
+    """Whether :func:`make_ma_vec_env` can build ``env`` as a batched numpy port with these kwargs.
+
+    True for simple_spread with discrete actions (:class:`~sb3_qmix.envs.VecSimpleSpread`) and for
+    the RWARE variants :class:`~sb3_qmix.envs.VecRware` covers (see :func:`rware_port_problem`).
+
+    :param env: an env name (anything else has no port).
+    :param env_kwargs: the env's keyword arguments.
+    :return: True when ``make_ma_vec_env(env, env_kwargs=env_kwargs, vectorized=True)`` works.
+    """
+    if not isinstance(env, str):
+        return False
+    if is_simple_spread(env):
+        return not (env_kwargs or {}).get("continuous_actions", False)
+    kwargs = rware_port_kwargs(env, env_kwargs)
+    return kwargs is not None and rware_port_problem(kwargs) is None
+
+
 def make_ma_vec_env(
     env: EnvSpec,
     n_envs: int = 1,
@@ -110,11 +130,22 @@ def make_ma_vec_env(
     reward_aggregation: str = "sum",
     monitor_dir: str | None = None,
     vec_env_kwargs: dict[str, Any] | None = None,
-    vectorized: bool = False,
+    vectorized: bool | None = None,
 ) -> VecEnv:
     """Create a VecEnv of :class:`ParallelEnvAdapter`, modelled on SB3's ``make_vec_env``.
 
     Each slot is one whole multi-agent env wrapped in SB3's ``Monitor`` (team return and length).
+    Two envs also have a batched numpy port with the same spaces, observations, rewards and
+    episode ends, stepped all at once (``VecMonitor`` keeps the team return and length):
+
+    - RWARE (``"rware:rware-tiny-2ag-v2"`` and the other registered ``Warehouse`` ids):
+      :class:`~sb3_qmix.envs.VecRware`, **used by default** (it replays rware step by step, seeds
+      included). Variants it does not cover (image or dict observations, ``msg_bits > 0``, a
+      custom layout, rendering, ``gymnasium.make`` options such as ``max_episode_steps``) fall back
+      to the original env with a warning; a ``vec_env_cls`` or ``vec_env_kwargs`` also selects the
+      original.
+    - simple_spread: :class:`~sb3_qmix.envs.VecSimpleSpread`, only with ``vectorized=True``. The
+      default stays the PettingZoo env, which evaluations use as the reference.
 
     :param env: an mpe2 module name, a built-in name, ``"package.module:factory"``, ``"module:gym_id"``
         (a gymnasium multi-agent env, e.g. ``"lbforaging:Foraging-8x8-2p-2f-coop-v3"``), a callable
@@ -126,18 +157,35 @@ def make_ma_vec_env(
     :param reward_aggregation: ``"sum"`` or ``"mean"`` over agents.
     :param monitor_dir: where ``Monitor`` writes its CSV files (``None``: not written).
     :param vec_env_kwargs: keyword arguments for the VecEnv class.
-    :param vectorized: use the batched numpy :class:`~sb3_qmix.envs.VecSimpleSpread` (same spaces,
-        physics and rewards as mpe2, all envs stepped at once) instead of one PettingZoo env per slot.
-        Only for simple_spread (``"simple_spread_v3"`` or ``"simple_spread_v4"``).
+    :param vectorized: ``True`` for the batched port (an error where there is none), ``False`` for
+        one original env per slot, ``None`` (default) for the port of RWARE and the original otherwise.
     :return: the VecEnv.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
-    if vectorized:
+    rware_kwargs = rware_port_kwargs(env, env_kwargs) if isinstance(env, str) and vectorized is not False else None
+    if rware_kwargs is not None:
+        problem = rware_port_problem(rware_kwargs)
+        if problem is None and (vec_env_cls is not None or vec_env_kwargs):
+            problem = "VecRware is its own VecEnv (vec_env_cls and vec_env_kwargs do not apply)"
+        if problem is None:
+            vec: VecEnv = VecRware(
+                n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, gym_id=env.rpartition(":")[2],
+                **rware_kwargs,
+            )  # fmt: skip
+            return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
+        if vectorized:
+            raise ValueError(
+                f"vectorized=True, but VecRware cannot build {env!r} with these arguments: {problem}. "
+                "Fix: pass vectorized=False (or leave it unset) to step the original rware env."
+            )
+        warnings.warn(f"{env}: {problem}, so the original rware env is used (vectorized=False).", stacklevel=2)
+    elif vectorized:
         if not is_simple_spread(env):
             raise ValueError(
-                f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))}, got {env!r}. "
-                "Fix: drop vectorized=True to step the PettingZoo env itself."
+                f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))} and the "
+                f"registered rware ids ('rware:rware-tiny-2ag-v2', ...), got {env!r}. "
+                "Fix: drop vectorized=True to step the env itself."
             )
         kwargs = dict(env_kwargs or {})
         if kwargs.pop("continuous_actions", False):

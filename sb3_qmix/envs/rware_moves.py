@@ -140,15 +140,16 @@ def _longest_path(succ: dict, comp: set[Cell], n_nodes: int) -> list[Cell]:
 
 
 def resolve_moves(
-    nxt: np.ndarray, target_cell: np.ndarray, starts: np.ndarray, targets: np.ndarray
+    nxt: np.ndarray, target_cell: np.ndarray, cell_x: np.ndarray, cell_y: np.ndarray, own_cell: np.ndarray
 ) -> np.ndarray:
     """RWARE's collision rule for a batch of worlds.
 
     :param nxt: ``(E, n)`` for each robot, the robot whose cell it wants (itself when it stays),
         or ``-1`` when it drives into an empty cell.
-    :param target_cell: ``(E, n)`` an id of the wanted cell (any injective cell numbering).
-    :param starts: ``(E, n, 2)`` robot cells ``(x, y)`` (for the pure-Python fallback).
-    :param targets: ``(E, n, 2)`` wanted cells ``(x, y)`` (for the pure-Python fallback).
+    :param target_cell: ``(E, n)`` the wanted cell's number (its own cell when it stays).
+    :param cell_x: ``(n_cells,)`` column ``x`` of each cell number (for the pure-Python fallback).
+    :param cell_y: ``(n_cells,)`` row ``y`` of each cell number.
+    :param own_cell: ``(E, n)`` each robot's cell number.
     :return: ``(E, n)`` bool, whether each robot is committed; a moving robot that is not stays.
     """
     E, n = nxt.shape
@@ -202,7 +203,7 @@ def resolve_moves(
         n_nodes = n + first_root.sum(axis=1)
         shorter = 2 * comp_nodes < n_nodes[:, None]
         for e in np.flatnonzero((tie & shorter).any(axis=1)):
-            s = [(int(x), int(y)) for x, y in starts[e]]
-            t = [(int(x), int(y)) for x, y in targets[e]]
+            s = [(int(cell_x[c]), int(cell_y[c])) for c in own_cell[e]]
+            t = [(int(cell_x[c]), int(cell_y[c])) for c in target_cell[e]]
             committed[e] = nx_committed(s, t)
     return committed

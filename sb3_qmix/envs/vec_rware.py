@@ -302,6 +302,16 @@ class VecRware(VecEnv):
             layers[3, gy, gx] = 1.0
         self._goal_cells = [(gy + r) * self._Wp + gx + r for gx, gy in self.goals]
         self._inner = np.add.outer(np.arange(r, r + H) * self._Wp, np.arange(r, r + W)).reshape(-1)  # (H*W,)
+        # Per padded cell: its (x, y) and the cell FORWARD reaches in each direction (clamped to the grid,
+        # as Agent.req_location does).
+        cy, cx = np.divmod(np.arange(self._cells), self._Wp)
+        self._cell_x, self._cell_y = cx - r, cy - r
+        fx = np.clip(self._cell_x[:, None] + _DX, 0, W - 1)
+        fy = np.clip(self._cell_y[:, None] + _DY, 0, H - 1)
+        self._forward_cell = self._cell(fx, fy)  # (cells, 4)
+        # Row offsets into flattened (E, n + 1) and (E, S + 1) lookup tables (index 0: no robot / shelf).
+        self._rows_agents = (np.arange(E) * (n + 1))[:, None]
+        self._rows_shelves = (np.arange(E) * (S + 1))[:, None]
 
     # ------------------------------------------------------------------ simulation
     def _cell(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -362,11 +372,12 @@ class VecRware(VecEnv):
         seen_shelf = flat_shelves[cells].reshape(E, n * K)
         dir_ext = np.zeros((E, n + 1), dtype=np.int64)  # id 0 (no robot) shows UP
         dir_ext[:, 1:] = self._dir
+        requested = self._requested.reshape(-1)
         sensors = obs[:, :, 8:].reshape(E, n, K, 7)
         sensors[..., 0] = (seen_agent > 0).reshape(E, n, K)
-        sensors[..., 1:5] = _EYE4[np.take_along_axis(dir_ext, seen_agent, axis=1)].reshape(E, n, K, 4)
+        sensors[..., 1:5] = _EYE4[dir_ext.reshape(-1)[seen_agent + self._rows_agents]].reshape(E, n, K, 4)
         sensors[..., 5] = (seen_shelf > 0).reshape(E, n, K)
-        sensors[..., 6] = np.take_along_axis(self._requested, seen_shelf, axis=1).reshape(E, n, K)
+        sensors[..., 6] = requested[seen_shelf + self._rows_shelves].reshape(E, n, K)
 
         state = np.empty((E, self.state_dim), dtype=np.float32)
         state[:] = self._state_const
@@ -379,7 +390,7 @@ class VecRware(VecEnv):
         start = RWARE_HEADER + RWARE_PER_AGENT * n
         shelf_cells = self._shelf_grid[:, self._inner]  # (E, H*W)
         state[:, start : start + cells_hw] = shelf_cells > 0
-        state[:, start + cells_hw : start + 2 * cells_hw] = np.take_along_axis(self._requested, shelf_cells, axis=1)
+        state[:, start + cells_hw : start + 2 * cells_hw] = requested[shelf_cells + self._rows_shelves]
         return {"obs": obs, "state": state, "action_mask": self._mask.copy()}
 
     def _simulate(self, actions: np.ndarray) -> np.ndarray:
@@ -393,26 +404,21 @@ class VecRware(VecEnv):
         rows = np.arange(E)[:, None]
         x, y, d = self._x, self._y, self._dir
         loaded = self._carry > 0
-        forward = actions == FORWARD
-        tx = np.where(forward, np.clip(x + _DX[d], 0, W - 1), x)
-        ty = np.where(forward, np.clip(y + _DY[d], 0, H - 1), y)
         own = self._cell(x, y)
-        tcell = self._cell(tx, ty)
-        moving = tcell != own
+        tcell = np.where(actions == FORWARD, self._forward_cell[own, d], own)
+        moving = tcell != own  # FORWARD into a wall stays, like any other action
         occupant = self._agent_grid[rows, tcell]  # (E, n) robot id at the target, 0 for none
         loaded_ext = np.zeros((E, n + 1), dtype=bool)
         loaded_ext[:, 1:] = loaded
         # A loaded robot cannot drive into a standing shelf (one not carried by the robot there).
         blocked = loaded & moving & (self._shelf_grid[rows, tcell] > 0)
-        blocked &= ~np.take_along_axis(loaded_ext, occupant, axis=1)
-        actions = np.where(blocked, NOOP, actions)
-        moving &= ~blocked
-        ar = np.arange(n)
-        nxt = np.where(moving, occupant - 1, ar)  # -1: an empty cell; itself: a self-loop
-        edge_x, edge_y = np.where(moving, tx, x), np.where(moving, ty, y)
-        committed = resolve_moves(
-            nxt, np.where(moving, tcell, own), np.stack([x, y], axis=-1), np.stack([edge_x, edge_y], axis=-1)
-        )
+        if blocked.any():
+            blocked &= ~loaded_ext.reshape(-1)[occupant + self._rows_agents]
+            actions = np.where(blocked, NOOP, actions)
+            moving &= ~blocked
+            tcell = np.where(blocked, own, tcell)
+        nxt = np.where(moving, occupant - 1, np.arange(n))  # -1: an empty cell; itself: a self-loop
+        committed = resolve_moves(nxt, tcell, self._cell_x, self._cell_y, own)
         go = moving & committed  # forward robots that are not committed do nothing (NOOP)
 
         rewards = np.zeros((E, n))
@@ -426,10 +432,11 @@ class VecRware(VecEnv):
             self._shelf_grid[e_idx[has], old[has]] = 0
             self._agent_grid[e_idx, new] = a_idx + 1
             self._shelf_grid[e_idx[has], new[has]] = carried[has]
-            x[e_idx, a_idx] = tx[e_idx, a_idx]
-            y[e_idx, a_idx] = ty[e_idx, a_idx]
-            self._shelf_x[e_idx[has], carried[has]] = tx[e_idx, a_idx][has]
-            self._shelf_y[e_idx[has], carried[has]] = ty[e_idx, a_idx][has]
+            new_x, new_y = self._cell_x[new], self._cell_y[new]
+            x[e_idx, a_idx] = new_x
+            y[e_idx, a_idx] = new_y
+            self._shelf_x[e_idx[has], carried[has]] = new_x[has]
+            self._shelf_y[e_idx[has], carried[has]] = new_y[has]
         # Turns.
         d[:] = np.where(actions == LEFT, _TURN_LEFT[d], np.where(actions == RIGHT, _TURN_RIGHT[d], d))
         # TOGGLE_LOAD: lift the shelf in the cell, or put the carried one down off the highways.

@@ -106,9 +106,8 @@ def is_parallel_env(env: Any) -> bool:
         return True
     if isinstance(env, (AECEnv, gym.Env, type)) or hasattr(env, "agent_selection"):
         return False
-    return (
-        hasattr(env, "possible_agents")
-        and all(callable(getattr(env, name, None)) for name in ("reset", "step", "observation_space", "action_space"))
+    return hasattr(env, "possible_agents") and all(
+        callable(getattr(env, name, None)) for name in ("reset", "step", "observation_space", "action_space")
     )
 
 

@@ -51,7 +51,6 @@ TASK_FINISHED: dict[str, Callable[[Any], bool]] = {
 }
 
 
-
 def _lbf_forget_positions(env: Any) -> None:
     # LBF spawns players away from the previous episode's positions, so reset(seed=s) depends on
     # the last episode and re-seeded evaluations would not replay the same episodes.

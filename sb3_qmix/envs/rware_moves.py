@@ -108,10 +108,8 @@ def _cycle(succ: dict, comp: set[Cell]) -> list[Cell] | None:
 def _longest_path(succ: dict, comp: set[Cell], n_nodes: int) -> list[Cell]:
     # G.subgraph(comp): show_nodes(nbunch_iter(comp)) stores set(<generator over comp>).
     shown = set(x for x in comp)  # noqa: C401  (a generator, as networkx builds it: same insertion order)
-    if 2 * len(shown) < n_nodes:  # FilterAtlas.__iter__ walks the shorter set
-        order = list(shown)
-    else:
-        order = [x for x in succ if x in shown]
+    # FilterAtlas.__iter__ walks the set when it is under half of the graph, else the graph's nodes.
+    order = list(shown) if 2 * len(shown) < n_nodes else [x for x in succ if x in shown]
     # .copy() adds edges by walking nodes in that order: that is each node's predecessor order.
     preds: dict[Cell, list[Cell]] = {v: [] for v in order}
     for u in order:

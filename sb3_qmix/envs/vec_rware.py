@@ -23,6 +23,7 @@ from gymnasium import spaces
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from sb3_qmix.envs.entities import find_entity_layout
 from sb3_qmix.envs.grid_states import RWARE_HEADER, RWARE_LAYERS, RWARE_PER_AGENT, rware_state_dim
 from sb3_qmix.envs.rware_moves import resolve_moves
 
@@ -230,7 +231,6 @@ class VecRware(VecEnv):
         self.normalised_coordinates = bool(normalised_coordinates)
         self.reward_aggregation = reward_aggregation
         self.possible_agents = [f"agent_{i}" for i in range(n)]
-        self.entity_layout = None  # as ParallelEnvAdapter finds for rware (no registered layout)
 
         # Layout (Warehouse._make_layout_from_params).
         H, W = (column_height + 1) * shelf_rows + 2, 3 * shelf_columns + 1
@@ -265,6 +265,7 @@ class VecRware(VecEnv):
         self.render_mode = None
         super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n))
         self.metadata = {**self.metadata, "name": "rware", "gym_id": gym_id}
+        self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
 
         E = self.num_envs
         self._rngs = [seeding.np_random(None if seed is None else seed + i)[0] for i in range(E)]
@@ -518,9 +519,8 @@ class VecRware(VecEnv):
                 "Fix: pass one MultiDiscrete action of length n_agents per env."
             )
         a = a.reshape(self.num_envs, self.n_agents)
-        if a.dtype.kind not in "iu":
-            if not np.array_equal(a, np.round(a)):
-                raise ValueError("Actions must be integers in [0, 5). Fix: pass integer action indices.")
+        if a.dtype.kind not in "iu" and not np.array_equal(a, np.round(a)):
+            raise ValueError("Actions must be integers in [0, 5). Fix: pass integer action indices.")
         a = a.astype(np.int64)
         if a.min() < 0 or a.max() >= _N_ACTIONS:
             raise ValueError(

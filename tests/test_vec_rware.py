@@ -346,6 +346,8 @@ def test_expert_runs_on_the_port_unchanged_and_delivers() -> None:
         (dict(render_mode="rgb_array"), "render"),
         (dict(max_episode_steps=20), "max_episode_steps"),
         (dict(reward_type=1), "RewardType"),
+        (dict(reward_type="GLOBAL"), "RewardType"),  # rware would pay nothing: it compares with its members
+        (dict(observation_type="FLATTENED"), "observation_type"),  # rware would give dict observations
         (dict(shelf_columns=2), "odd"),
     ],
 )
@@ -355,8 +357,26 @@ def test_uncovered_variants_are_refused_or_fall_back(kwargs: dict, match: str) -
     assert not has_vectorized_port("rware:rware-tiny-2ag-v2", kwargs)
     with pytest.raises(ValueError, match=f"(?s){match}.*vectorized=False"):
         make_ma_vec_env("rware:rware-tiny-2ag-v2", env_kwargs=kwargs, vectorized=True)
-    with pytest.raises(ValueError, match="vectorized=False"):
-        VecRware(n_envs=1, **merged)
+    if any(isinstance(kwargs.get(k), str) for k in ("reward_type", "observation_type")):
+        VecRware(n_envs=1, **merged)  # VecRware's own API takes the names
+    else:
+        with pytest.raises(ValueError, match="vectorized=False"):
+            VecRware(n_envs=1, **merged)
+
+
+def test_mean_aggregation_and_reward_names() -> None:
+    kwargs = dict(max_steps=40, reward_type=RewardType.GLOBAL)
+    ref = make_ma_vec_env("rware:rware-tiny-4ag-v2", 2, 0, kwargs, reward_aggregation="mean", vectorized=False)
+    port = make_ma_vec_env("rware:rware-tiny-4ag-v2", 2, 0, kwargs, reward_aggregation="mean")
+    merged = {**rware_port_kwargs("rware-tiny-4ag-v2", kwargs), "reward_type": "GLOBAL"}
+    by_name = VecRware(n_envs=2, seed=0, reward_aggregation="mean", **merged)
+    ref.reset(), port.reset(), by_name.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        actions = rng.integers(0, 5, (2, 4))
+        out = ref.step(actions)
+        _compare(out, port.step(actions), 2)
+        np.testing.assert_array_equal(by_name.step(actions)[1], out[1])
 
 
 def test_default_builder_picks_the_port_and_falls_back_with_a_notice() -> None:

@@ -67,15 +67,21 @@ def _is_int(value: Any) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
-def _enum_name(value: Any) -> str | None:
+def _enum_name(value: Any, enum_name: str, names_ok: bool) -> str | None:
+    # rware compares with its Enum members, so a plain string or int there means something else to it
+    # (a string observation_type gives dict observations, a string reward_type no rewards at all).
+    if isinstance(value, str):
+        return value if names_ok else None
     name = getattr(value, "name", None)
-    return name if isinstance(name, str) else None
+    return name if type(value).__name__ == enum_name and isinstance(name, str) else None
 
 
-def rware_port_problem(kwargs: Mapping[str, Any]) -> str | None:
+def rware_port_problem(kwargs: Mapping[str, Any], names_ok: bool = False) -> str | None:
     """Why :class:`VecRware` cannot reproduce a ``Warehouse`` built with these arguments.
 
     :param kwargs: ``Warehouse`` keyword arguments (a registered id's kwargs merged with the user's).
+    :param names_ok: accept ``reward_type`` and ``observation_type`` as names (``"GLOBAL"``), as
+        :class:`VecRware` does; rware itself needs its ``RewardType`` / ``ObservationType`` members.
     :return: ``None`` when the port covers them, else a sentence naming the argument.
     """
     unknown = sorted(set(kwargs) - set(_DEFAULTS) - set(_IGNORED) - {"render_mode"})
@@ -86,13 +92,14 @@ def rware_port_problem(kwargs: Mapping[str, Any]) -> str | None:
         return "VecRware does not render (render_mode must be None)"
     if kw["layout"]:
         return "custom layouts (layout=...) are not covered"
-    if _enum_name(kw["observation_type"]) != "FLATTENED" and kw["observation_type"] != "FLATTENED":
-        return f"observation_type={kw['observation_type']} is not covered (only ObservationType.FLATTENED)"
+    obs_given = "observation_type" in kwargs
+    if _enum_name(kw["observation_type"], "ObservationType", names_ok or not obs_given) != "FLATTENED":
+        return f"observation_type={kw['observation_type']!r} is not covered (only ObservationType.FLATTENED)"
     if kw["msg_bits"] != 0:
         return f"msg_bits={kw['msg_bits']} (communication) is not covered (only msg_bits=0)"
     reward = kw["reward_type"]
-    if (_enum_name(reward) if not isinstance(reward, str) else reward) not in _REWARD_NAMES:
-        return f"reward_type={reward!r} is not a rware RewardType"
+    if _enum_name(reward, "RewardType", names_ok or "reward_type" not in kwargs) not in _REWARD_NAMES:
+        return f"reward_type={reward!r} is not a member of rware's RewardType"
     for name in ("shelf_columns", "column_height", "shelf_rows", "n_agents", "request_queue_size"):
         if not _is_int(kw[name]) or kw[name] < (0 if name == "request_queue_size" else 1):
             return f"{name}={kw[name]!r} must be a positive integer"
@@ -212,7 +219,7 @@ class VecRware(VecEnv):
             max_inactivity_steps=max_inactivity_steps, max_steps=max_steps, reward_type=reward_type, layout=layout,
             observation_type=observation_type, normalised_coordinates=normalised_coordinates, **kwargs,
         )  # fmt: skip
-        problem = rware_port_problem(given)
+        problem = rware_port_problem(given, names_ok=True)
         if problem is not None:
             raise ValueError(
                 f"VecRware cannot reproduce this RWARE variant: {problem}. "
@@ -226,7 +233,7 @@ class VecRware(VecEnv):
         self.max_steps = int(max_steps) if max_steps else None
         self.max_inactivity_steps = int(max_inactivity_steps) if max_inactivity_steps else None
         self.max_episode_length = self.max_steps  # what the adapter reads (the inactivity cut is no fixed length)
-        reward_name = reward_type if isinstance(reward_type, str) else _enum_name(reward_type)
+        reward_name = _enum_name(reward_type, "RewardType", names_ok=True)
         self.reward_type = str(reward_name)
         self.normalised_coordinates = bool(normalised_coordinates)
         self.reward_aggregation = reward_aggregation

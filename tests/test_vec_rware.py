@@ -251,6 +251,13 @@ def _nx_reference(starts: list, targets: list) -> list[bool]:
     return [i in committed for i in range(len(starts))]
 
 
+def _ring(x0: int, y0: int, w: int, h: int, clockwise: bool) -> list[tuple[int, int]]:
+    """The cells around a ``w x h`` block from ``(x0, y0)``, in driving order."""
+    ring = [(x0 + i, y0) for i in range(w)] + [(x0 + w - 1, y0 + j) for j in range(1, h)]
+    ring += [(x0 + i, y0 + h - 1) for i in range(w - 2, -1, -1)] + [(x0, y0 + j) for j in range(h - 2, 0, -1)]
+    return ring if clockwise else ring[::-1]
+
+
 def test_collision_rule_matches_networkx_on_random_crowds(monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(0)
     W = H = 5
@@ -259,14 +266,22 @@ def test_collision_rule_matches_networkx_on_random_crowds(monkeypatch: pytest.Mo
     real = rware_moves.nx_committed
     monkeypatch.setattr(rware_moves, "nx_committed", lambda s, t: fallbacks.append(1) or real(s, t))
     kinds: Counter = Counter()
-    for _ in range(600):
+    for _ in range(800):
         n = int(rng.integers(2, 14))
-        cells = rng.choice(W * H, n, replace=False)
-        starts = [(int(c % W), int(c // W)) for c in cells]
-        targets = []
-        for x, y in starts:
+        edges: dict[tuple[int, int], tuple[int, int]] = {}
+        if rng.random() < 0.3:  # a ring of 4 or 6 robots driving round (random other robots may cut in)
+            w, h = (2, 2) if rng.random() < 0.6 else (3, 2)
+            ring = _ring(int(rng.integers(0, W - w + 1)), int(rng.integers(0, H - h + 1)), w, h, rng.random() < 0.5)
+            edges = {cell: ring[(k + 1) % len(ring)] for k, cell in enumerate(ring)}
+        free = [c for c in range(W * H) if (c % W, c // W) not in edges]
+        for c in rng.choice(free, max(n - len(edges), 0), replace=False):
+            x, y = int(c % W), int(c // W)
             dx, dy = _STEP[int(rng.integers(4))] if rng.random() < 0.8 else (0, 0)
-            targets.append((min(max(x + dx, 0), W - 1), min(max(y + dy, 0), H - 1)))
+            edges[(x, y)] = (min(max(x + dx, 0), W - 1), min(max(y + dy, 0), H - 1))
+        order = rng.permutation(len(edges))  # robot order decides networkx's ties
+        starts = [list(edges)[i] for i in order]
+        targets = [edges[s] for s in starts]
+        n = len(starts)
         expected = _nx_reference(starts, targets)
         assert nx_committed(starts, targets) == expected
         own = np.array([[y * W + x for x, y in starts]])
@@ -274,8 +289,19 @@ def test_collision_rule_matches_networkx_on_random_crowds(monkeypatch: pytest.Mo
         occupant = {int(c): i for i, c in enumerate(own[0])}
         nxt = np.array([[i if tcell[0, i] == own[0, i] else occupant.get(int(tcell[0, i]), -1) for i in range(n)]])
         assert resolve_moves(nxt, tcell, cell_x, cell_y, own)[0].tolist() == expected, (starts, targets)
-        kinds["contested"] += len(targets) - len(set(targets))
+        moving = [t for s, t in zip(starts, targets, strict=True) if s != t]
+        kinds["contested"] += len(moving) - len(set(moving))
+        for i in range(n):  # cycles of 3 or more robots, counted at their first robot
+            seen, j = [], i
+            while j is not None and j not in seen and targets[j] != starts[j]:
+                seen.append(j)
+                j = occupant.get(int(tcell[0, j]))
+            if len(seen) >= 3 and j == i and i == min(seen):
+                kinds["cycle3+"] += 1
+                assert all(expected[k] for k in seen)  # a cycle longer than 2 always moves
+    print(f"{dict(kinds)}, set-order fallbacks: {len(fallbacks)}")  # shown with pytest -s
     assert fallbacks and kinds["contested"] > 0  # both tie orders were exercised
+    assert kinds["cycle3+"] > 0
 
 
 def test_spaces_and_attributes_match_the_adapter() -> None:

@@ -438,3 +438,23 @@ def test_vec_env_api_and_bad_actions() -> None:
     np.testing.assert_array_equal(obs["obs"], port._observe()["obs"][2])
     with pytest.raises(ValueError, match="share a cell"):
         port.set_state(0, x=np.zeros(2, dtype=np.int64), y=np.zeros(2, dtype=np.int64))
+
+
+# Whole 500-step episodes (about 2 s each): the expert on tiny-4ag, random play on medium-6ag.
+@pytest.mark.parametrize(("gym_id", "policy"), [("rware-tiny-4ag-v2", "expert"), ("rware-medium-6ag-v2", "random")])
+def test_whole_episodes_match_rware(gym_id: str, policy: str) -> None:
+    n_envs = 2
+    ref, port = _pair(gym_id, n_envs, seed=21)
+    obs = ref.reset()
+    port.reset()
+    planner, rng = RwarePlanner(), np.random.default_rng(1)
+    n_agents = port.get_attr("n_agents")[0]
+    for t in range(1, 502):  # step 501 is the first of the next episode
+        if policy == "expert":
+            actions = planner.predict(obs)[0]
+        else:
+            actions = np.where(rng.random((n_envs, n_agents)) < 0.5, 1, rng.integers(0, 5, (n_envs, n_agents)))
+        out = ref.step(actions)
+        _compare(out, port.step(actions), n_envs)
+        obs = out[0]
+        assert out[2].all() == (t == 500)

@@ -157,6 +157,7 @@ def test_expert_actions_match_rware_step_by_step(gym_id: str, reward_type: Rewar
         obs = out[0]
         rewards += out[1]
     assert (rewards >= 2).all(), rewards  # deliveries (and put-downs) happened in every world
+    assert gym_id == "rware-tiny-2ag-v2" or seen["chain"] > 0, seen  # the expert queues its robots
 
 
 def _set_both(wh: Any, port: VecRware, robots: list[tuple[int, int, int, int]], queue: list[int]) -> None:

@@ -18,6 +18,11 @@ the iteration order of a Python ``set`` of ``(x, y)`` tuples (``FilterAtlas.__it
 The first case is reproduced with array ranks; worlds with a tie in the second case are resolved
 by :func:`nx_committed`, which replays networkx's own set constructions in pure Python (same
 insertions, so the same hash-table order) for that world.
+
+This mirrors networkx 3.x (read from 3.6.1: ``_plain_bfs`` returning its ``seen`` set,
+``show_nodes``, ``FilterAtlas.__iter__``, ``Graph.copy``, ``dag_longest_path``); another networkx
+whose iteration orders differ would break ties differently, which ``tests/test_vec_rware.py``
+detects by comparing with the installed networkx.
 """
 
 from __future__ import annotations

@@ -408,7 +408,6 @@ class VecRware(VecEnv):
         :return: ``(E, n)`` float64 rewards per robot.
         """
         E, n = actions.shape
-        H, W = self.grid_size
         rows = np.arange(E)[:, None]
         x, y, d = self._x, self._y, self._dir
         loaded = self._carry > 0

@@ -33,9 +33,7 @@ def make_eval_env(config: ExperimentConfig) -> VecEnv:
     :param config: the config.
     :return: the VecEnv.
     """
-    return make_ma_vec_env(
-        config.env, n_envs=1, seed=config.eval.seed, env_kwargs=config.env_kwargs or None, vectorized=False
-    )
+    return make_ma_vec_env(config.env, n_envs=1, seed=config.eval.seed, env_kwargs=config.env_kwargs or None, vectorized=False)
 
 
 def make_model(

@@ -30,8 +30,7 @@ from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter, is_parallel_env, unpack_agent_obs
-from sb3_qmix.envs.make import make_ma_vec_env
-from sb3_qmix.envs.mpe2_versions import is_simple_spread
+from sb3_qmix.envs.make import has_vectorized_port, make_ma_vec_env
 from sb3_qmix.qmix.ensemble import MixerEnsemble
 from sb3_qmix.qmix.heads import HeadEnsemble
 from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
@@ -57,14 +56,15 @@ def env_from_name(
     """The VecEnv QMIX builds from an env name (``QMIX(env=name)`` and ``QMIX.load(env=name)``).
 
     :param name: an env name for :func:`~sb3_qmix.envs.make_ma_vec_env`.
-    :param n_envs: envs stepped together (``None``: 8 for the vectorized simple_spread, else 1).
+    :param n_envs: envs stepped together (``None``: 8 for a batched port, else 1).
     :param seed: seed of the first env.
     :param env_kwargs: keyword arguments of the env.
-    :param vectorized: use :class:`~sb3_qmix.envs.VecSimpleSpread` (``None``: for simple_spread).
+    :param vectorized: use the batched numpy port, :class:`~sb3_qmix.envs.VecSimpleSpread` or
+        :class:`~sb3_qmix.envs.VecRware` (``None``: wherever one covers the env and its kwargs).
     :return: the VecEnv.
     """
-    if vectorized is None:  # the batched port is verified against mpe2 step by step
-        vectorized = is_simple_spread(name)
+    if vectorized is None and has_vectorized_port(name, env_kwargs):  # ports are checked step by step
+        vectorized = True
     n_envs = n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
     return make_ma_vec_env(name, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vectorized=vectorized)
 
@@ -137,9 +137,10 @@ class QMIX(OffPolicyAlgorithm):
     :param n_envs: number of envs when ``env`` is a name (an error otherwise: a built env has its own
         count); default 8 for the vectorized simple_spread, else 1.
     :param env_kwargs: keyword arguments for the env when ``env`` is a name (an error otherwise).
-    :param vectorized: when ``env`` is a name, use :class:`~sb3_qmix.envs.VecSimpleSpread` (default
-        for ``"simple_spread_v3"`` / ``"simple_spread_v4"``: the same dynamics as mpe2, checked step by
-        step, with all envs stepped as one numpy batch).
+    :param vectorized: when ``env`` is a name, use its batched numpy port (default wherever one covers
+        the env: :class:`~sb3_qmix.envs.VecSimpleSpread` for ``"simple_spread_v3"`` / ``"simple_spread_v4"``,
+        :class:`~sb3_qmix.envs.VecRware` for ``"rware:..."`` ids; the same dynamics as the originals,
+        checked step by step, with all envs stepped as one numpy batch).
     :param replay_buffer_kwargs: extra keyword arguments for the replay buffer.
     :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean``.
     :param tensorboard_log: TensorBoard log folder.

@@ -9,11 +9,15 @@ seeds: 2
 experiments:
   - name: plain
     config: recipe_base.yaml
+  # round 1's gate20_dqfd: a random warm-up (the callback's default warm-up is now the expert's, so
+  # without warmup_expert_fraction: 0 this arm is warmup_dqfd itself, which its first run showed:
+  # the same returns to the digit)
   - name: gate20_dqfd
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25}
+               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               warmup_expert_fraction: 0.0}
   - name: warmup_dqfd
     config: recipe_base.yaml
     overrides:

@@ -103,7 +103,6 @@ class EpisodeReplayBuffer(ReplayBuffer):
             )
         self.max_episode_length = int(max_episode_length)
         self.burn_in = int(burn_in)
-        self.demo_threshold = 0.5
         self.set_demo_threshold(demo_threshold)
         self.n_episodes = max(buffer_size // self.max_episode_length, 1)
         self.handle_timeout_termination = handle_timeout_termination

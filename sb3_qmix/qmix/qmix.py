@@ -561,7 +561,10 @@ class QMIX(OffPolicyAlgorithm):
         online utilities over available actions (double Q). Time-limit cuts are not terminations,
         so they bootstrap. With ``expert_margin > 0`` the large-margin loss on expert-labelled steps is added
         (:meth:`_margin_loss`); with an ensemble, its members then take one step on the same batch.
+        Nothing happens while the buffer holds no finished episode or window yet.
         """
+        if self.replay_buffer.n_complete() == 0:
+            return  # no finished episode (or window) to learn from yet: a short first rollout of many envs
         self.policy.set_training_mode(True)
         optimizers = [self.policy.optimizer] + ([self.ensemble.optimizer] if self.ensemble is not None else [])
         self._update_learning_rate(optimizers)

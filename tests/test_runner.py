@@ -202,3 +202,79 @@ def test_changed_config_of_a_checkpointed_run_is_an_error(tmp_path, monkeypatch,
     assert "checkpoint was made with another config" in (runs / "tiny" / "seed_0" / "error.txt").read_text()
     assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0  # the same config resumes
     assert json.loads((runs / "tiny" / "seed_0" / "result.json").read_text())["resumed_from"] == [200]
+
+
+def interrupt_after(monkeypatch, n_saves: int) -> None:
+    """Stop the suite (KeyboardInterrupt) right after the ``n_saves``-th checkpoint of any run."""
+    real_save = checkpoints.RunCheckpointCallback.save
+
+    def save(self, *args, **kwargs):
+        checkpoint = real_save(self, *args, **kwargs)
+        if self.n_saved >= n_saves:
+            raise KeyboardInterrupt
+        return checkpoint
+
+    monkeypatch.setattr(checkpoints.RunCheckpointCallback, "save", save)
+
+
+def one_run_suite(tmp_path: Path, extra: str = "") -> Path:
+    (tmp_path / "tiny.yaml").write_text(TINY.format(steps=600, checkpoint=200) + extra)
+    (tmp_path / "suite.yaml").write_text("seeds: 1\nexperiments:\n  - config: tiny.yaml\n")
+    return tmp_path / "suite.yaml"
+
+
+def test_checkpoint_without_replay_buffer_refills_it_before_training(tmp_path, monkeypatch, capsys):
+    # Training every 5 vector steps: the first rollout after the resume ends before any episode does.
+    suite_path = one_run_suite(
+        tmp_path,
+        "algorithm: {learning_starts: 200, buffer_size: 2000, ensemble_size: 2, train_freq: [5, step]}\n"
+        "checkpoint: {freq: 200, replay_buffer: false}\n",
+    )
+    runs = tmp_path / "runs"
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 1)
+        with pytest.raises(KeyboardInterrupt):
+            run_suite(load_suite(suite_path), runs, workers=1)
+    checkpoint = latest_checkpoint(runs / "tiny" / "seed_0" / "checkpoints")
+    assert checkpoint is not None and checkpoint.buffer_path is None
+    from sb3_qmix import QMIX
+
+    at_checkpoint = QMIX.load(checkpoint.model_path)
+    # Before the refill, the first train() after the resume sampled an empty buffer and the run failed.
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0
+    out = capsys.readouterr().out
+    assert "the checkpoint has no replay buffer" in out and "1 trained, 0 already finished, 0 failed" in out
+    result = json.loads((runs / "tiny" / "seed_0" / "result.json").read_text())
+    assert result["resumed_from"] == [200] and result["num_timesteps"] == 600
+    model = QMIX.load(runs / "tiny" / "seed_0" / "model.zip")
+    assert model._n_updates > at_checkpoint._n_updates  # training went on once the buffer was refilled
+    assert model.gradient_steps == at_checkpoint.gradient_steps > 0  # not left at 0
+
+
+def test_unreadable_checkpoint_falls_back_to_the_previous_one(tmp_path, monkeypatch, capsys):
+    suite_path = one_run_suite(tmp_path)
+    runs = tmp_path / "runs"
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 2)
+        with pytest.raises(KeyboardInterrupt):
+            run_suite(load_suite(suite_path), runs, workers=1)
+    found = checkpoints.all_checkpoints(runs / "tiny" / "seed_0" / "checkpoints")
+    assert [c.num_timesteps for c in found] == [400, 200]  # the previous one is kept
+    found[0].model_path.write_bytes(b"not a zip")
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0
+    assert "unreadable checkpoint" in capsys.readouterr().out
+    assert json.loads((runs / "tiny" / "seed_0" / "result.json").read_text())["resumed_from"] == [200]
+
+
+def test_no_readable_checkpoint_names_the_folders_to_delete(tmp_path, monkeypatch, capsys):
+    suite_path = one_run_suite(tmp_path)
+    runs = tmp_path / "runs"
+    with monkeypatch.context() as patch:
+        interrupt_after(patch, 1)
+        with pytest.raises(KeyboardInterrupt):
+            run_suite(load_suite(suite_path), runs, workers=1)
+    checkpoint = latest_checkpoint(runs / "tiny" / "seed_0" / "checkpoints")
+    checkpoint.model_path.write_bytes(b"not a zip")
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 1
+    out = capsys.readouterr().out
+    assert f"Fix: delete {checkpoint.path}" in out

@@ -3,7 +3,9 @@
 A checkpoint is a folder ``step_<num_timesteps>/`` holding ``model.zip``, ``replay_buffer.pkl``
 (optional) and ``state.json`` (times, expert counters, ...). It is written under a temporary
 name and renamed when complete, so a run killed while saving leaves the previous checkpoint
-intact; older checkpoints are deleted after the rename.
+intact. The previous checkpoint is kept as well (older ones are deleted after the rename): a
+checkpoint that cannot be read back (a disk error, a partial copy) is then not the end of the
+run, see :func:`all_checkpoints`.
 
 Checkpoints are taken at episode boundaries: SB3 calls callbacks after stepping the envs but
 before storing the step, so the callback notes the state at a step where every env finished its
@@ -32,6 +34,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 MODEL_FILE = "model.zip"
 BUFFER_FILE = "replay_buffer.pkl"
 STATE_FILE = "state.json"
+KEEP = 2  # the newest checkpoint and the previous one, its fallback
 
 
 @dataclass
@@ -59,22 +62,38 @@ class Checkpoint:
         return path if path.is_file() else None
 
 
+def all_checkpoints(directory: str | os.PathLike[str]) -> list[Checkpoint]:
+    """The complete checkpoints in ``directory``, newest first.
+
+    A resuming run tries them in this order: when the newest cannot be loaded, the previous one
+    (kept by :meth:`RunCheckpointCallback.save`) is the fallback.
+
+    :param directory: a run's checkpoint folder.
+    :return: the checkpoints (empty when there is none).
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        return []
+    found = []
+    for path in directory.glob("step_*"):
+        state_file = path / STATE_FILE
+        if path.is_dir() and state_file.is_file() and (path / MODEL_FILE).is_file():
+            try:
+                state = json.loads(state_file.read_text())
+                found.append(Checkpoint(path, int(state["num_timesteps"]), state))
+            except (ValueError, KeyError, TypeError):
+                continue  # an unreadable state.json: the checkpoint is not complete
+    return sorted(found, key=lambda c: c.num_timesteps, reverse=True)
+
+
 def latest_checkpoint(directory: str | os.PathLike[str]) -> Checkpoint | None:
     """The newest complete checkpoint in ``directory``.
 
     :param directory: a run's checkpoint folder.
     :return: the checkpoint, or ``None`` when there is none.
     """
-    directory = Path(directory)
-    if not directory.is_dir():
-        return None
-    found = []
-    for path in directory.glob("step_*"):
-        state_file = path / STATE_FILE
-        if path.is_dir() and state_file.is_file() and (path / MODEL_FILE).is_file():
-            state = json.loads(state_file.read_text())
-            found.append(Checkpoint(path, int(state["num_timesteps"]), state))
-    return max(found, key=lambda c: c.num_timesteps) if found else None
+    found = all_checkpoints(directory)
+    return found[0] if found else None
 
 
 class RunCheckpointCallback(BaseCallback):
@@ -132,7 +151,7 @@ class RunCheckpointCallback(BaseCallback):
         return dict(self.state_fn()) if self.state_fn is not None else {}
 
     def save(self, num_timesteps: int, state: dict[str, Any] | None = None, episode_boundary: bool = True) -> Checkpoint:
-        """Write a checkpoint now (atomically), then delete the older ones.
+        """Write a checkpoint now (atomically), then delete all but it and the previous one.
 
         :param num_timesteps: the step it stands for: the last stored one (the model's count can be
             ``n_envs`` more, for the step taken after an episode boundary, which is not stored).
@@ -154,9 +173,8 @@ class RunCheckpointCallback(BaseCallback):
         (tmp / STATE_FILE).write_text(json.dumps(full_state, indent=2))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
-        for old in self.directory.glob("step_*"):
-            if old != final:
-                shutil.rmtree(old, ignore_errors=True)
+        for old in all_checkpoints(self.directory)[KEEP:]:
+            shutil.rmtree(old.path, ignore_errors=True)
         self._next = (steps // self.save_freq + 1) * self.save_freq if self.save_freq > 0 else 0
         self._waited = 0
         self.n_saved += 1

@@ -20,6 +20,12 @@ goes on) and adaptive threshold (``ExpertExplorationCallback.state_dict``), wall
 time, the evaluation curve up to the checkpoint, the TensorBoard run. What restarts: the
 training envs (reset, seeded with ``seed + num_timesteps``), open expert plans, and the random
 generators' streams, so a resumed run is not bit-identical to an uninterrupted one.
+
+A checkpoint saved without its replay buffer (``checkpoint.replay_buffer: false``) resumes with
+an empty one: training waits until the loaded policy has collected ``learning_starts``
+transitions again (:class:`~sb3_qmix.experiments.refill.RefillBufferCallback`). A checkpoint
+that cannot be read back is renamed ``broken_step_*`` and the previous one (checkpoints keep
+one fallback) is loaded instead; when none can be read, the error names the folders to delete.
 """
 
 from __future__ import annotations
@@ -151,11 +157,10 @@ def _train(job: RunJob) -> dict[str, Any]:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
-    from sb3_qmix import __version__
-    from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model, make_train_env
-    from sb3_qmix.experiments.checkpoints import RunCheckpointCallback, latest_checkpoint
-    from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return
-    from sb3_qmix.qmix import QMIX
+    from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
+    from sb3_qmix.experiments.checkpoints import RunCheckpointCallback, all_checkpoints
+    from sb3_qmix.experiments.evaluation import EvalCurveCallback
+    from sb3_qmix.experiments.refill import RefillBufferCallback
 
     th.set_num_threads(job.threads)
     config = job.config
@@ -163,14 +168,9 @@ def _train(job: RunJob) -> dict[str, Any]:
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "error.txt").unlink(missing_ok=True)
     checkpoint_dir = run_dir / "checkpoints"
-    checkpoint = latest_checkpoint(checkpoint_dir)
-    config_file = run_dir / "config.yaml"
-    if checkpoint is not None and config_file.is_file() and read_yaml(config_file) != read_yaml_roundtrip(config):
-        raise ConfigError(
-            f"{config_file}: the run's checkpoint was made with another config than {config.source} gives now. Fix: "
-            f"restore the config, or delete {run_dir} to start this run again with the new one."
-        )
-    save_config(config, config_file)
+    checkpoints = all_checkpoints(checkpoint_dir)
+    _check_same_config(config, run_dir, resuming=bool(checkpoints))
+    save_config(config, run_dir / "config.yaml")
 
     record_path = config.expert.callback_kwargs.get("record_path") if config.expert is not None else None
     if record_path is not None and not os.path.isabs(record_path):
@@ -179,25 +179,27 @@ def _train(job: RunJob) -> dict[str, Any]:
 
     tensorboard_log = str(run_dir) if tensorboard_available() else None
     expert = make_expert_callback(config, verbose=job.verbose)
-    state: dict[str, Any] = {}
-    if checkpoint is None:
+    refill: RefillBufferCallback | None = None
+    loaded = _load_checkpoint(job, checkpoints, tensorboard_log) if checkpoints else None
+    if loaded is None:
         # From scratch: whatever an earlier attempt left (curve rows, TensorBoard run) goes.
         (run_dir / "eval.csv").unlink(missing_ok=True)
         for old in run_dir.glob("QMIX_*"):
             shutil.rmtree(old, ignore_errors=True)
-        model = make_model(config, tensorboard_log=tensorboard_log)
+        model, checkpoint, state = make_model(config, tensorboard_log=tensorboard_log), None, {}
     else:
+        model, checkpoint = loaded
         state = checkpoint.state
-        env = make_train_env(config, seed=config.seed + checkpoint.num_timesteps)
-        model = QMIX.load(checkpoint.model_path, env=env, tensorboard_log=tensorboard_log)
-        model.num_timesteps = checkpoint.num_timesteps  # the step after the boundary was not stored: take it again
-        if checkpoint.buffer_path is not None:
-            model.load_replay_buffer(checkpoint.buffer_path)
-            model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
-            model.replay_buffer.end_open_episodes()  # the envs restart: no episode goes on across the resume
         if expert is not None:
             expert.load_state_dict(state.get("expert", {}))
         print(f"{job.experiment} seed {job.seed}: resuming from step {checkpoint.num_timesteps}", flush=True)
+        if checkpoint.buffer_path is None:
+            refill = RefillBufferCallback(model.learning_starts, verbose=job.verbose)
+            print(
+                f"{job.experiment} seed {job.seed}: the checkpoint has no replay buffer (checkpoint.replay_buffer: "
+                f"false): collecting {refill.min_transitions} transitions with the loaded policy before training goes on",
+                flush=True,
+            )
     resumed_from = [*state.get("resumed_from", []), *([checkpoint.num_timesteps] if checkpoint else [])]
 
     evaluator = EvalCurveCallback(
@@ -224,16 +226,80 @@ def _train(job: RunJob) -> dict[str, Any]:
     checkpointer = RunCheckpointCallback(
         checkpoint_dir, config.checkpoint.freq, config.checkpoint.replay_buffer, state_fn=run_state, verbose=job.verbose
     )
-    callbacks: list[BaseCallback] = [cb for cb in (expert, evaluator, checkpointer) if cb is not None]
+    callbacks: list[BaseCallback] = [cb for cb in (refill, expert, evaluator, checkpointer) if cb is not None]
     # 0 steps left (a checkpoint at the very end): learn(0) still adds the curve's final point if missing.
     remaining = max(config.total_timesteps - model.num_timesteps, 0)
     model.learn(remaining, callback=CallbackList(callbacks), reset_num_timesteps=checkpoint is None, tb_log_name="QMIX")
+    result = _finish(job, model, evaluator, expert, run_state(), resumed_from)
+    shutil.rmtree(checkpoint_dir, ignore_errors=True)
+    return result
 
+
+def _check_same_config(config: ExperimentConfig, run_dir: Path, resuming: bool) -> None:
+    """Refuse to resume a run's checkpoint with another config than the one it was made with."""
+    config_file = run_dir / "config.yaml"
+    if resuming and config_file.is_file() and read_yaml(config_file) != read_yaml_roundtrip(config):
+        raise ConfigError(
+            f"{config_file}: the run's checkpoint was made with another config than {config.source} gives now. Fix: "
+            f"restore the config, or delete {run_dir} to start this run again with the new one."
+        )
+
+
+def _load_checkpoint(job: RunJob, checkpoints: list[Any], tensorboard_log: str | None) -> tuple[Any, Any] | None:
+    """Load the newest readable checkpoint; an unreadable one is set aside and the previous one tried.
+
+    :param job: the run.
+    :param checkpoints: its checkpoints, newest first (:func:`~sb3_qmix.experiments.checkpoints.all_checkpoints`).
+    :param tensorboard_log: the model's TensorBoard folder.
+    :return: ``(model, checkpoint)``; ``None`` when there is no checkpoint.
+    :raises RuntimeError: when none of them can be read, naming the folders to delete.
+    """
+    from sb3_qmix.experiments.build import make_train_env
+    from sb3_qmix.qmix import QMIX
+
+    broken: list[str] = []
+    for checkpoint in checkpoints:
+        env = make_train_env(job.config, seed=job.config.seed + checkpoint.num_timesteps)
+        try:
+            model = QMIX.load(checkpoint.model_path, env=env, tensorboard_log=tensorboard_log)
+            if checkpoint.buffer_path is not None:
+                model.load_replay_buffer(checkpoint.buffer_path)
+        except Exception as exc:  # noqa: BLE001 (a zip, pickle or torch error: any unreadable file)
+            env.close()
+            broken.append(f"{checkpoint.path} ({type(exc).__name__}: {exc})")
+            continue
+        model.num_timesteps = checkpoint.num_timesteps  # the step after the boundary was not stored: take it again
+        if checkpoint.buffer_path is not None:
+            model.replay_buffer.pending_expert = None  # set by the expert for a step that was never stored
+            model.replay_buffer.end_open_episodes()  # the envs restart: no episode goes on across the resume
+        for newer in checkpoints[: len(broken)]:  # set aside, not deleted: the files can still be looked at
+            newer.path.rename(newer.path.with_name("broken_" + newer.path.name))
+            print(f"{job.experiment} seed {job.seed}: unreadable checkpoint {newer.path} set aside", flush=True)
+        return model, checkpoint
+    folders = " ".join(str(c.path) for c in checkpoints)
+    raise RuntimeError(
+        f"no checkpoint of this run can be read: {'; '.join(broken)}. Fix: delete {folders} "
+        "and run the same command again (the run starts from scratch)."
+    )
+
+
+def _finish(
+    job: RunJob, model: Any, evaluator: Any, expert: Any, final_state: dict[str, Any], resumed_from: list[int]
+) -> dict[str, Any]:
+    """Evaluate the trained model, save it and write ``result.json`` (the done marker, last).
+
+    :return: the contents of ``result.json``.
+    """
+    from sb3_qmix import __version__
+    from sb3_qmix.experiments.build import make_eval_env
+    from sb3_qmix.experiments.evaluation import mean_return
+
+    config = job.config
+    run_dir = Path(job.run_dir)
     final_env = make_eval_env(config)
     final_mean, final_std = mean_return(model, final_env, config.eval.final_episodes, config.eval.deterministic)
     final_env.close()
     model.save(run_dir / "model.zip")
-    final_state = run_state()
     result = {
         "experiment": job.experiment,
         "seed": job.seed,
@@ -253,7 +319,6 @@ def _train(job: RunJob) -> dict[str, Any]:
         "finished": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     _write_json(result, run_dir / RESULT_FILE)  # the done marker: written last
-    shutil.rmtree(checkpoint_dir, ignore_errors=True)
     return result
 
 

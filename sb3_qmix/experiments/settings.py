@@ -49,6 +49,7 @@ class CheckpointSettings:
 
     :param freq: env steps between checkpoints (0: none; an interrupted run then restarts from scratch).
     :param replay_buffer: also save the replay buffer (large: it holds ``buffer_size`` transitions).
+        Without it a resumed run first collects ``learning_starts`` transitions, then trains.
     """
 
     freq: int = 25_000

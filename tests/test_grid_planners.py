@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from stable_baselines3.common.logger import configure
 
 from sb3_qmix import QMIX, ExpertExplorationCallback
 from sb3_qmix.envs import ParallelEnvAdapter, make_ma_vec_env
@@ -149,3 +150,33 @@ def test_grid_experts_drive_expert_exploration_without_failures(key):
     callback = ExpertExplorationCallback(planner, warmup_steps=0, uncertainty_threshold=0.0, max_query_fraction=1.0)
     model.learn(total_timesteps=70, callback=callback)
     assert callback.n_expert_steps > 0 and callback.n_failures == 0
+
+
+class _AlwaysLoad(LbfPlanner):
+    """An LBF expert that always plans LOAD (action 5)."""
+
+    def plan_env(self, state, action_mask):
+        return np.full(action_mask.shape[0], 5, dtype=np.int64), {}
+
+
+def test_masked_grid_action_is_a_failure_and_never_taught():
+    model = QMIX("MlpPolicy", LBF, ensemble_size=2, learning_starts=30, batch_size=2, seed=0,
+                 policy_kwargs=dict(hidden_dim=16))  # fmt: skip
+    callback = ExpertExplorationCallback(_AlwaysLoad(), warmup_steps=0, uncertainty_threshold=0.0, max_query_fraction=1.0)
+    model.set_logger(configure(None, []))
+    callback.init_callback(model)
+    callback.on_training_start({}, {})  # installs the expert hook, as learn() does
+    obs = model.env.reset()
+    obs["action_mask"][:] = 1
+    obs["action_mask"][0, 1, 5] = 0  # agent 1 of env 0 cannot load
+    # predict returns the planned action as it is, not the first available one (no-op) in its place
+    planned, _ = callback.planner.predict(obs)
+    assert planned[0].tolist() == [5, 5]
+    model._last_obs = obs
+    before = callback.n_failures
+    agents = np.zeros((1, 2), dtype=np.int64)
+    with pytest.warns(RuntimeWarning, match="not available under its action mask"):
+        executed, used = model.expert_hook(obs, agents, np.ones(1, np.float32))
+    assert callback.n_failures == before + 1, "the masked expert action counts as a failure"
+    assert not used.any(), "and is not stored as an expert label"
+    np.testing.assert_array_equal(executed, agents)  # the agents' own actions are executed

@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-from sb3_qmix.planners.base import check_actions
 from sb3_qmix.planners.tasks import TaskAdapter, TaskLike, get_task
 
 
@@ -70,8 +69,11 @@ class GridPlanner(ABC):
     """Base of the grid experts: SB3-style ``predict`` over the adapter's Dict observation.
 
     Subclasses implement :meth:`plan_env` for one env's global state; ``predict`` loops over the
-    batch and checks that every action is available. Planners keep no memory between calls (each
-    call replans from the state), so any subset of envs can be handed over at any step.
+    batch. An action the env's action mask forbids is returned as planned (not replaced by an
+    available one): :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` counts such an
+    env as a failure and uses the agents' own actions there, so the action is never taught.
+    Planners keep no memory between calls (each call replans from the state), so any subset of
+    envs can be handed over at any step.
 
     :param task: the task adapter, its registered name, or an env to look it up from
     :param task_class: the adapter class this planner needs
@@ -125,10 +127,8 @@ class GridPlanner(ABC):
         if mask.shape[0] != states.shape[0] or mask.shape[-1] != n_actions:
             raise ValueError(f"action_mask of shape {mask.shape} does not fit {states.shape[0]} envs of {n_actions} actions.")
         actions = np.stack([self.plan_env(states[e], mask[e])[0] for e in range(states.shape[0])]).astype(np.int64)
-        # an action the env's mask forbids falls back to the first available one (e.g. no-op)
-        ok = np.take_along_axis(mask, actions[..., None], axis=-1)[..., 0].astype(bool)
-        actions = np.where(ok, actions, mask.argmax(axis=-1))
-        check_actions(actions, mask)
+        # An action the env's mask forbids is returned as planned, not swapped for an available one:
+        # the expert callback then counts that env as a failure and neither executes nor teaches it.
         return (actions if batched else actions[0]), state
 
     @abstractmethod

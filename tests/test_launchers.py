@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import os
 import sys
+import threading
+import time
 import types
 from pathlib import Path
 
@@ -21,7 +24,7 @@ from ray_cluster import local_ray_cluster  # noqa: E402
 from test_runner import make_suite  # noqa: E402
 
 #: what differs between two runs of the same seed: clocks
-CLOCKS = {"wall_time", "train_time", "finished"}
+CLOCKS = {"wall_time", "train_time", "finished", "planner_seconds"}
 
 
 def figures(runs: Path, experiment: str, seed: int = 0) -> dict:
@@ -77,29 +80,43 @@ class FakeRayError(Exception):
     pass
 
 
-class FakeRef:
-    """An ObjectRef stand-in (hashable, by identity)."""
-
-    def __init__(self, fn, args) -> None:
-        self.fn, self.args = fn, args
-
-
 class FakeRay(types.ModuleType):
-    """Ray's task API, run in this process: records each task's options; tasks of ``lost`` jobs die for good."""
+    """Ray's task API on a thread pool in this process: tasks run at once, finish in any order, can be cancelled.
 
-    def __init__(self, lost: tuple[str, ...] = ()) -> None:
+    Records each task's options, how many tasks ran at once, and the cancelled refs; tasks of
+    ``lost`` experiments die for good.
+    """
+
+    def __init__(self, lost: tuple[str, ...] = (), cpus: int = 2) -> None:
         super().__init__("ray")
         self.exceptions = types.SimpleNamespace(RayError=FakeRayError)
         self.options: list[dict] = []
         self.lost = lost
-        self.in_flight = 0
-        self.max_in_flight = 0
+        self.cpus = cpus
+        self.pool = concurrent.futures.ThreadPoolExecutor(8)
+        self.lock = threading.Lock()
+        self.running = 0
+        self.max_running = 0
+        self.cancelled: list[concurrent.futures.Future] = []
 
     def is_initialized(self) -> bool:
         return True
 
     def cluster_resources(self) -> dict:
-        return {"CPU": 2.0}
+        return {"CPU": float(self.cpus)}
+
+    def _run(self, fn, args):
+        with self.lock:
+            self.running += 1
+            self.max_running = max(self.max_running, self.running)
+        try:
+            job = args[1]
+            if getattr(job, "experiment", None) in self.lost:
+                raise FakeRayError("the worker died 4 times")
+            return fn(*args)
+        finally:
+            with self.lock:
+                self.running -= 1
 
     def remote(self, fn):
         fake = self
@@ -110,38 +127,79 @@ class FakeRay(types.ModuleType):
                 return self
 
             def remote(self, *args):
-                fake.in_flight += 1
-                fake.max_in_flight = max(fake.max_in_flight, fake.in_flight)
-                return FakeRef(fn, args)
+                return fake.pool.submit(fake._run, fn, args)
 
         return Task()
 
     def wait(self, refs, num_returns=1):
-        return refs[:num_returns], refs[num_returns:]
+        done, _ = concurrent.futures.wait(refs, return_when=concurrent.futures.FIRST_COMPLETED)
+        ready = [ref for ref in refs if ref in done][:num_returns]
+        return ready, [ref for ref in refs if ref not in ready]
 
     def get(self, ref):
-        fn, args = ref.fn, ref.args
-        self.in_flight -= 1
-        if args[1].experiment in self.lost:
-            raise FakeRayError("the worker died 4 times")
-        return fn(*args)
+        return ref.result()
 
     def cancel(self, ref, force=False):
-        pass
+        self.cancelled.append(ref)
+        ref.cancel()
 
 
-def test_ray_launcher_logic_with_a_fake_ray(tmp_path, monkeypatch):
+def sleep_then_return(job: tuple[str, float]) -> str:
+    time.sleep(job[1])
+    return job[0]
+
+
+def test_ray_launcher_runs_tasks_at_once_in_completion_order_and_cancels_on_ctrl_c(monkeypatch):
+    fake = FakeRay(cpus=2)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    jobs = [("slow", 0.5), ("fast", 0.05), ("next", 0.05), ("last", 0.05)]
+    order = [value for _, value in RayLauncher().map(sleep_then_return, jobs)]
+    assert fake.max_running == 2, "two tasks ran at once: the cluster's 2 CPUs"
+    assert order.index("slow") > order.index("fast"), "results come as tasks finish, not in submission order"
+    assert sorted(order) == sorted(name for name, _ in jobs)
+
+    # --workers caps the tasks in flight below the cluster's CPUs.
+    fake = FakeRay(cpus=4)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    assert len(list(make_launcher("ray", workers=1).map(sleep_then_return, jobs))) == 4
+    assert fake.max_running == 1
+    with pytest.raises(ValueError, match="--workers"):
+        make_launcher("ray", workers=0)
+
+    # Ctrl-C while tasks run: the tasks still in flight are cancelled, no further job is taken.
+    fake = FakeRay(cpus=2)
+    monkeypatch.setitem(sys.modules, "ray", fake)
+    taken: list[str] = []
+
+    def tracked():
+        for job in [("long", 2.0), ("quick", 0.05), ("never", 0.05)]:
+            taken.append(job[0])
+            yield job
+
+    with pytest.raises(KeyboardInterrupt):
+        for _, value in RayLauncher().map(sleep_then_return, tracked()):
+            assert value == "quick"
+            raise KeyboardInterrupt
+    assert taken == ["long", "quick"], "the next job is taken only after the last result was handled"
+    assert len(fake.cancelled) == 1 and not fake.cancelled[0].done(), "the long task, still running, was cancelled"
+    fake.pool.shutdown(wait=True)
+
+
+def test_ray_launcher_logic_with_a_fake_ray(tmp_path, monkeypatch, capsys):
     fake = FakeRay(lost=("no_expert",))
     monkeypatch.setitem(sys.modules, "ray", fake)
-    suite = load_suite(make_suite(tmp_path, steps=200, seeds=1))
-    outcome = run_suite(suite, tmp_path / "ray", launcher="ray")
+    suite_path = make_suite(tmp_path, steps=200, seeds=1)
+    # One task at a time (--workers 1): the runs share this process and its random generators.
+    argv = ["benchmark", str(suite_path), "--runs-dir", str(tmp_path / "ray"), "--launcher", "ray", "--workers", "1"]
+    assert main(argv) == 1
+    assert "FAILED no_expert seed 0: FakeRayError: the worker died 4 times" in capsys.readouterr().out
     assert isinstance(make_launcher("ray"), RayLauncher)
     assert [o["num_cpus"] for o in fake.options] == [1, 1] and [o["num_gpus"] for o in fake.options] == [0.0, 0.0]
-    assert all(o["max_retries"] == 3 for o in fake.options) and fake.max_in_flight == 2  # the cluster's 2 CPUs
-    status = {run.experiment: run for run in outcome.runs}
-    assert status["tiny"].status == "done"
-    assert status["no_expert"].status == "failed" and "FakeRayError: the worker died 4 times" in status["no_expert"].error
-    assert figures(tmp_path / "ray", "tiny")["num_timesteps"] == 200  # (same figures as local: the cluster test)
+    assert all(o["max_retries"] == 3 for o in fake.options) and fake.max_running == 1  # --workers 1 is honoured
+    # The run that came back has the figures of the same run trained locally.
+    run_suite(load_suite(suite_path), tmp_path / "local", experiments=["tiny"])
+    assert figures(tmp_path / "ray", "tiny") == figures(tmp_path / "local", "tiny")
+    fake.pool.shutdown(wait=True)
 
 
 # ---------------------------------------------------------------------------------------------- a real cluster

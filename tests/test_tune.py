@@ -80,17 +80,18 @@ def test_bad_search_space_names_the_key(tmp_path, change, pattern):
     assert str(path) in str(exc.value)
 
 
-def test_train_and_benchmark_accept_a_config_with_a_tune_block(tmp_path):
-    from sb3_qmix.commands.train import build_config
+def test_train_and_benchmark_accept_a_config_with_a_tune_block(tmp_path, capsys):
+    import json
 
-    args = type("Args", (), {"config": str(write(tmp_path)), "env": None, "n_agents": None, "policy": None})()
-    args.total_timesteps = args.seed = args.eval_episodes = args.eval_freq = None
-    args.overrides = []
-    assert build_config(args).tune is not None
-    from sb3_qmix.experiments.suite import load_suite
-
-    (tmp_path / "suite.yaml").write_text("experiments:\n  - config: tiny.yaml\n")
-    assert load_suite(tmp_path / "suite.yaml").experiments["tiny"].tune is not None
+    config = write(tmp_path, steps=200)
+    log = tmp_path / "train"
+    assert main(["train", str(config), "--eval-episodes", "1", "--log-dir", str(log)]) == 0  # the tune block is ignored
+    assert (log / "model.zip").is_file()
+    (tmp_path / "suite.yaml").write_text("seeds: 1\nexperiments:\n  - config: tiny.yaml\n")
+    runs = tmp_path / "runs"
+    assert main(["benchmark", str(tmp_path / "suite.yaml"), "--runs-dir", str(runs)]) == 0
+    assert json.loads((runs / "tiny" / "seed_0" / "result.json").read_text())["num_timesteps"] == 200
+    assert "1 trained, 0 already finished, 0 failed" in capsys.readouterr().out
 
 
 # ---------------------------------------------------------------------------------------------- trials
@@ -125,6 +126,21 @@ def test_tune_without_optuna_or_search_space_is_a_clear_error(tmp_path, monkeypa
     monkeypatch.setitem(sys.modules, "optuna", None)
     assert main(["tune", str(write(tmp_path)), "--trials", "1", "--out-dir", str(tmp_path / "o")]) == 1
     assert "pip install 'sb3_qmix[optuna]'" in capsys.readouterr().err
+
+
+def test_journal_storage_for_studies_shared_between_machines(tmp_path, capsys):
+    from optuna.storages import JournalStorage
+
+    from sb3_qmix.experiments.tuning import default_storage, open_storage
+
+    assert default_storage(tmp_path, "ray") == str(tmp_path / "study.log")  # Ray's default: a journal, not sqlite
+    assert default_storage(tmp_path).startswith("sqlite:///")
+    journal = tmp_path / "shared" / "study.log"
+    command = ["tune", str(write(tmp_path, steps=200)), "--trials", "1", "--out-dir", str(tmp_path / "o")]
+    assert main([*command, "--storage", str(journal)]) == 0
+    assert isinstance(open_storage(str(journal)), JournalStorage) and journal.is_file()
+    study = optuna.load_study(study_name="tiny", storage=open_storage(str(journal)))
+    assert [t.state.name for t in study.trials] == ["COMPLETE"] and not (tmp_path / "o" / "study.db").exists()
 
 
 @pytest.mark.slow  # four tiny trials and a short training: 30 s here, minutes on a busy machine
@@ -183,7 +199,9 @@ def test_tune_on_a_ray_cluster(tmp_path, monkeypatch, capsys):
         command = ["tune", str(write(tmp_path, startup=2)), "--trials", "2", "--out-dir", str(out), "--launcher", "ray"]
         assert main(command) == 0
     assert "2 trials run now (2 complete" in capsys.readouterr().out  # both ran as tasks, at once, reporting to the storage
-    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{out / 'study.db'}")
+    from sb3_qmix.experiments.tuning import open_storage
+
+    study = optuna.load_study(study_name="tiny", storage=open_storage(str(out / "study.log")))  # Ray's default
     assert [t.state.name for t in study.trials] == ["COMPLETE", "COMPLETE"]
     assert all(sorted(t.intermediate_values) == [0, 200, 400] for t in study.trials)
     assert load_config(out / "best.yaml").tune is None

@@ -22,7 +22,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     parser.add_argument("suite", metavar="SUITE.yaml", help="suite file (see examples/configs/paper_suite.yaml)")
     parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the suite's 'seeds')")
-    parser.add_argument("--workers", type=int, default=1, help="runs in parallel, one process each (1: in this process)")
+    parser.add_argument(
+        "--workers", type=int, default=None,
+        help="runs at once: local processes (default 1: in this process), or with --launcher ray the most Ray "
+        "tasks in flight (default: the cluster's CPUs)",
+    )  # fmt: skip
     parser.add_argument("--runs-dir", default=None, help="where runs go (default: runs/<suite name>)")
     parser.add_argument("--experiments", nargs="+", default=None, metavar="NAME", help="only these experiments")
     parser.add_argument("--total-timesteps", type=int, default=None, help="replace every config's budget")
@@ -51,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
     from sb3_qmix.experiments.config import ConfigError
     from sb3_qmix.experiments.suite import load_suite
 
-    if args.workers < 1 or (args.seeds is not None and args.seeds < 1):
+    if (args.workers is not None and args.workers < 1) or (args.seeds is not None and args.seeds < 1):
         print("sb3-qmix benchmark: error: --workers and --seeds must be >= 1", file=sys.stderr)
         return 2
     try:

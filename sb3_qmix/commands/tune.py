@@ -25,8 +25,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("config", metavar="CONFIG.yaml", help="experiment config with a 'tune' block")
     parser.add_argument("--trials", type=int, required=True, help="finished trials (complete or pruned) the study should have")
     parser.add_argument(
-        "--storage", default=None, help="Optuna storage URL, e.g. sqlite:///study.db (default: sqlite in OUT_DIR/study.db)"
-    )
+        "--storage", default=None,
+        help="Optuna storage: a URL (sqlite:///study.db, postgresql://...) or a journal file ending in .log, which "
+        "trials on several machines can share over NFS (sqlite cannot) (default: OUT_DIR/study.db, or "
+        "OUT_DIR/study.log with --launcher ray)",
+    )  # fmt: skip
     parser.add_argument("--study-name", default=None, help="the study in the storage (default: the config's name)")
     parser.add_argument("--out-dir", default=None, help="trial folders and best.yaml (default: runs/tune/<config name>)")
     parser.add_argument(

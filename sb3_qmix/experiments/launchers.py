@@ -9,7 +9,8 @@ tasks still running are cancelled.
 
 ``LocalLauncher`` is the default of ``sb3-qmix benchmark`` (``--workers`` processes).
 ``RayLauncher`` (``--launcher ray [--address ADDR]``) runs each job as a Ray task with one CPU,
-or one GPU as well when the job asks for one (a config with ``algorithm.device: cuda``). A
+or one GPU as well when the job asks for one (a config with ``algorithm.device: cuda``), as
+many at once as the cluster has CPUs, or ``--workers`` at most. A
 task whose worker dies is run again by Ray (``max_retries``); a run started again that way
 resumes from its checkpoints, so on a cluster the runs folder must be storage that every node
 sees at the same path.
@@ -88,21 +89,47 @@ class LocalLauncher:
         pool = concurrent.futures.ProcessPoolExecutor(
             self.workers, mp_context=context, initializer=init_worker, initargs=(self.threads,)
         )
+
+        def wait(futures: Iterable[Any]) -> Iterable[Any]:
+            return concurrent.futures.wait(futures, return_when=concurrent.futures.FIRST_COMPLETED)[0]
+
+        def result(future: Any) -> Any:
+            try:
+                return future.result()
+            except Exception as exc:  # noqa: BLE001 (a worker killed from outside: BrokenProcessPool)
+                return exc
+
         try:
-            yield from _drain(pool.submit, fn, iter(jobs), self.workers, meanwhile, concurrent.futures.Future.result)
+            yield from run_in_slots(lambda job: pool.submit(fn, job), iter(jobs), self.workers, meanwhile, wait, result)
         finally:
             pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _drain(
-    submit: Callable[..., Any],
-    fn: Callable[[Any], Any],
+def run_in_slots(
+    submit: Callable[[Any], Any],
     jobs: Iterator[Any],
     slots: int,
     meanwhile: Callable[[], None] | None,
+    wait: Callable[[Iterable[Any]], Iterable[Any]],
     result: Callable[[Any], Any],
+    cancel: Callable[[Any], None] | None = None,
 ) -> Iterator[tuple[Any, Any]]:
-    """Keep ``slots`` process-pool futures in flight; yield each as it completes."""
+    """Keep ``slots`` jobs in flight, taking the next job only when one finishes; yield each as it finishes.
+
+    The loop both launchers share: ``submit`` starts a job and returns its handle (a future, a
+    Ray ``ObjectRef``), ``wait`` returns the handles that finished among those given, ``result``
+    the value of a finished one (or the exception that stands for it).
+
+    :param submit: ``submit(job) -> handle``.
+    :param jobs: the jobs, taken one at a time.
+    :param slots: jobs in flight at once.
+    :param meanwhile: called once, after the first jobs were submitted.
+    :param wait: ``wait(handles) -> finished handles`` (at least one; blocks until then).
+    :param result: ``result(handle) -> value``.
+    :param cancel: called for each handle still in flight when the loop stops early (Ctrl-C, or
+        the caller stopped iterating).
+    :return: ``(job, value)`` pairs in completion order.
+    """
     pending: dict[Any, Any] = {}
 
     def refill() -> None:
@@ -110,21 +137,20 @@ def _drain(
             job = next(jobs, _END)
             if job is _END:
                 return
-            pending[submit(fn, job)] = job
+            pending[submit(job)] = job
 
-    refill()
-    if meanwhile is not None:
-        meanwhile()
-    while pending:
-        done, _ = concurrent.futures.wait(pending, return_when=concurrent.futures.FIRST_COMPLETED)
-        for future in done:
-            job = pending.pop(future)
-            try:
-                value = result(future)
-            except Exception as exc:  # noqa: BLE001 (a worker killed from outside: BrokenProcessPool)
-                value = exc
-            yield job, value
+    try:
         refill()
+        if meanwhile is not None:
+            meanwhile()
+        while pending:
+            for handle in wait(list(pending)):
+                yield pending.pop(handle), result(handle)
+            refill()
+    finally:
+        if cancel is not None:
+            for handle in pending:  # stopped early: nothing keeps running
+                cancel(handle)
 
 
 _END = object()
@@ -149,10 +175,14 @@ class RayLauncher:
     :param address: the cluster's address.
     :param threads: torch threads in each task.
     :param max_retries: reruns of a task whose worker died.
-    :param slots: tasks in flight at once (``None``: the cluster's CPUs).
+    :param slots: tasks in flight at once (``None``: the cluster's CPUs; ``--workers`` sets it).
+    :raises ValueError: for ``slots < 1``.
+    :raises ImportError: without Ray, naming the install command.
     """
 
     def __init__(self, address: str | None = None, threads: int = 1, max_retries: int = 3, slots: int | None = None) -> None:
+        if slots is not None and slots < 1:
+            raise ValueError(f"--workers (tasks in flight at once) must be >= 1, got {slots}.")
         self.ray = import_ray()
         self.address = address
         self.threads = int(threads)
@@ -188,41 +218,33 @@ class RayLauncher:
         slots = self.slots or max(int(ray.cluster_resources().get("CPU", 1)), 1)
         task = ray.remote(_ray_call)
         cwd = os.getcwd()
-        jobs = iter(jobs)
-        pending: dict[Any, Any] = {}
 
-        def refill() -> None:
-            while len(pending) < slots:
-                job = next(jobs, _END)
-                if job is _END:
-                    return
-                options = {"num_cpus": 1, "num_gpus": float(gpus(job)) if gpus is not None else 0.0}
-                ref = task.options(max_retries=self.max_retries, **options).remote(fn, job, self.threads, cwd)
-                pending[ref] = job
+        def submit(job: Any) -> Any:
+            options = {"num_cpus": 1, "num_gpus": float(gpus(job)) if gpus is not None else 0.0}
+            return task.options(max_retries=self.max_retries, **options).remote(fn, job, self.threads, cwd)
 
-        try:
-            refill()
-            if meanwhile is not None:
-                meanwhile()
-            while pending:
-                done, _ = ray.wait(list(pending), num_returns=1)
-                job = pending.pop(done[0])
-                try:
-                    value = ray.get(done[0])
-                except ray.exceptions.RayError as exc:  # the task's worker died more than max_retries times
-                    value = exc
-                yield job, value
-                refill()
-        finally:
-            for ref in pending:  # interrupted: nothing keeps running on the cluster
-                ray.cancel(ref, force=True)
+        def wait(refs: Iterable[Any]) -> Iterable[Any]:
+            return ray.wait(list(refs), num_returns=1)[0]
+
+        def result(ref: Any) -> Any:
+            try:
+                return ray.get(ref)
+            except ray.exceptions.RayError as exc:  # the task's worker died more than max_retries times
+                return exc
+
+        yield from run_in_slots(
+            submit, iter(jobs), slots, meanwhile, wait, result, cancel=lambda ref: ray.cancel(ref, force=True)
+        )
 
 
-def make_launcher(name: str, workers: int = 1, threads: int = 1, address: str | None = None) -> LocalLauncher | RayLauncher:
+def make_launcher(
+    name: str, workers: int | None = None, threads: int = 1, address: str | None = None
+) -> LocalLauncher | RayLauncher:
     """Build a launcher by name.
 
     :param name: ``"local"`` or ``"ray"``.
-    :param workers: processes of the local launcher.
+    :param workers: runs at once: processes of the local launcher (``None``: 1), Ray tasks in
+        flight (``None``: as many as the cluster has CPUs).
     :param threads: torch threads per run.
     :param address: the Ray cluster's address (``ray`` only).
     :return: the launcher.
@@ -232,9 +254,9 @@ def make_launcher(name: str, workers: int = 1, threads: int = 1, address: str | 
     if name == "local":
         if address is not None:
             raise ValueError("--address is the Ray cluster's address. Fix: add --launcher ray, or drop --address.")
-        return LocalLauncher(workers, threads)
+        return LocalLauncher(workers or 1, threads)
     if name == "ray":
-        return RayLauncher(address, threads)
+        return RayLauncher(address, threads, slots=workers)
     raise ValueError(f"unknown launcher {name!r}: one of {', '.join(LAUNCHERS)}.")
 
 

@@ -410,7 +410,7 @@ def plan_jobs(
 def run_suite(
     suite: Suite,
     runs_dir: str | os.PathLike[str],
-    workers: int = 1,
+    workers: int | None = None,
     experiments: Iterable[str] | None = None,
     total_timesteps: int | None = None,
     threads: int = 1,
@@ -423,14 +423,16 @@ def run_suite(
     With the local launcher and ``workers > 1`` runs go to that many spawned processes
     (``torch.set_num_threads(threads)`` in each); with ``workers=1`` they run one after another
     in this process. With ``launcher="ray"`` each run is a Ray task (one CPU; one GPU as well
-    for a config with ``algorithm.device: cuda``) on the cluster at ``address``, see
+    for a config with ``algorithm.device: cuda``) on the cluster at ``address``, ``workers`` of
+    them at most at once (``None``: as many as the cluster has CPUs), see
     :mod:`~sb3_qmix.experiments.launchers`; a task whose worker dies is run again and resumes
     from its checkpoints. Either way the same seeds give the same ``result.json`` figures. The
     random and scripted reference returns of each env config are measured here meanwhile.
 
     :param suite: the suite (:func:`~sb3_qmix.experiments.suite.load_suite`).
     :param runs_dir: the runs folder.
-    :param workers: parallel worker processes.
+    :param workers: runs at once: local worker processes (``None``: 1), or Ray tasks in flight
+        (``None``: the cluster's CPUs).
     :param experiments: only these experiments (default: all).
     :param total_timesteps: a budget that replaces every config's (finished runs are not redone).
     :param threads: torch threads per worker.
@@ -443,7 +445,7 @@ def run_suite(
     from sb3_qmix.experiments.build import check_expert_files
     from sb3_qmix.experiments.launchers import gpus_of, make_launcher
 
-    if workers < 1:
+    if workers is not None and workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}.")
     start = time.perf_counter()
     runs_dir = Path(os.path.abspath(runs_dir))  # Ray tasks may run elsewhere: the same path on shared storage

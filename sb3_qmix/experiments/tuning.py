@@ -9,7 +9,7 @@ the same step. A trial's value is the mean return of its final evaluation
 
 Layout of a study folder::
 
-    OUT_DIR/study.db              the Optuna storage (default; --storage names another)
+    OUT_DIR/study.db              the Optuna storage (default; study.log with --launcher ray; --storage names another)
     OUT_DIR/trial_<n>/config.yaml the trial's config (sampled values in place)
                       eval.csv    its evaluation curve
                       error.txt   the traceback of a trial that failed
@@ -19,8 +19,11 @@ Resuming: the study lives in its storage, and ``--trials N`` counts the finished
 study (complete or pruned), so running the same command again goes on to N. A trial that was
 running when the study was stopped (Ctrl-C, a killed process) is marked failed and its values
 are queued again, so the next trial redoes it from the start. One ``tune`` process drives a
-study at a time; with ``--launcher ray`` its trials run as Ray tasks, reporting to the storage
-(which must then be one every node reaches, e.g. a sqlite file on shared storage or a database).
+study at a time; with ``--launcher ray`` its trials run as Ray tasks, reporting to the storage,
+which must then be one every node reaches: a database URL, or a journal file on shared storage
+(a storage ending in ``.log`` is Optuna's ``JournalStorage``, as in rl-baselines3-zoo; it is the
+default with Ray). A sqlite file is safe on one machine only: its locking is broken on many NFS
+mounts.
 """
 
 from __future__ import annotations
@@ -174,7 +177,7 @@ def _train_trial(job: TrialJob) -> TrialOutcome:
     config = job.config
     trial_dir = Path(job.trial_dir)
     study = optuna.load_study(
-        study_name=job.study_name, storage=job.storage, pruner=make_pruner(job.settings, config.total_timesteps)
+        study_name=job.study_name, storage=open_storage(job.storage), pruner=make_pruner(job.settings, config.total_timesteps)
     )
     trial = optuna.trial.Trial(study, job.trial_id)
     save_config(config, trial_dir / "config.yaml")
@@ -216,9 +219,35 @@ class TuneOutcome:
     requeued: list[int] = field(default_factory=list)
 
 
-def default_storage(out_dir: str | os.PathLike[str]) -> str:
-    """:return: ``sqlite:///OUT_DIR/study.db`` (an absolute path: Ray tasks open it from anywhere on this machine)."""
+JOURNAL_SUFFIX = ".log"
+
+
+def default_storage(out_dir: str | os.PathLike[str], launcher: str = "local") -> str:
+    """The study's storage when ``--storage`` is not given (absolute paths: Ray tasks open them from anywhere).
+
+    :param out_dir: the study folder.
+    :param launcher: ``"local"``: ``sqlite:///OUT_DIR/study.db``; ``"ray"``: the journal file
+        ``OUT_DIR/study.log``, which trials on other machines can share over NFS.
+    :return: the storage.
+    """
+    if launcher == "ray":
+        return os.path.abspath(os.path.join(out_dir, "study" + JOURNAL_SUFFIX))
     return f"sqlite:///{os.path.abspath(os.path.join(out_dir, 'study.db'))}"
+
+
+def open_storage(storage: str) -> Any:
+    """What Optuna's ``storage=`` gets: a journal file for a path ending in ``.log``, else the URL itself.
+
+    :param storage: a storage URL (``sqlite:///...``, ``postgresql://...``) or a journal file path.
+    :return: the URL, or an ``optuna.storages.JournalStorage`` on that file.
+    """
+    if not storage.endswith(JOURNAL_SUFFIX):
+        return storage
+    from optuna.storages import JournalStorage
+    from optuna.storages.journal import JournalFileBackend
+
+    Path(storage).parent.mkdir(parents=True, exist_ok=True)
+    return JournalStorage(JournalFileBackend(storage))
 
 
 def _config_key(config: ExperimentConfig) -> str:
@@ -243,7 +272,7 @@ def tune(
     :param config: a config with a ``tune`` block.
     :param n_trials: finished trials (complete or pruned) the study should have.
     :param out_dir: the study folder (trial folders, ``best.yaml``, the default storage).
-    :param storage: an Optuna storage URL (default: :func:`default_storage`).
+    :param storage: an Optuna storage URL, or a journal file ending in ``.log`` (default: :func:`default_storage`).
     :param study_name: the study's name in the storage (default: the config's name).
     :param launcher: ``"local"`` (trials one after another in this process) or ``"ray"`` (Ray tasks, as many
         at once as the cluster has CPUs).
@@ -268,12 +297,12 @@ def tune(
         raise ValueError(f"--trials must be >= 1, got {n_trials}.")
     out = Path(os.path.abspath(out_dir))
     out.mkdir(parents=True, exist_ok=True)
-    storage = storage or default_storage(out)
+    storage = storage or default_storage(out, launcher)
     study_name = study_name or config.name
     optuna.logging.set_verbosity(optuna.logging.WARNING)  # the lines below say what happens
     runner = make_launcher(launcher, workers=1, threads=threads, address=address)
     study = optuna.create_study(
-        study_name=study_name, storage=storage, load_if_exists=True, direction="maximize",
+        study_name=study_name, storage=open_storage(storage), load_if_exists=True, direction="maximize",
         pruner=make_pruner(settings, config.total_timesteps),
     )  # fmt: skip
     study.sampler = make_sampler(settings, n_existing=len(study.get_trials(deepcopy=False)))

@@ -34,6 +34,8 @@ class DefaultsHelpFormatter(argparse.HelpFormatter):
         if not action.option_strings and action.nargs not in ("?", "*"):
             return text  # a required positional has no default
         return f"{text} (default: %(default)s)"
+
+
 _REGISTERED: list[AddParser] = []
 
 
@@ -84,6 +86,9 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     """Run ``sb3-qmix``.
 
+    Ctrl-C prints one line (with the command's ``on_interrupt`` hint, when it sets one) and
+    returns 130, the shell's code for an interrupted command.
+
     :param argv: arguments (``sys.argv[1:]`` when None)
     :return: the exit code
     """
@@ -92,7 +97,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if getattr(args, "func", None) is None:
         parser.print_help(sys.stderr)
         return 2
-    code = args.func(args)
+    try:
+        code = args.func(args)
+    except KeyboardInterrupt:
+        # One line, not a traceback; a command says how to go on through set_defaults(on_interrupt=...).
+        hint = getattr(args, "on_interrupt", None)
+        print(f"\nsb3-qmix {args.command}: interrupted." + (f" {hint}" if hint else ""), file=sys.stderr)
+        return 130
     return int(code or 0)
 
 

@@ -99,3 +99,36 @@ def test_train_without_tensorboard_says_so_once_with_the_install_command(tmp_pat
     out = capsys.readouterr().out
     assert out.count("TensorBoard is not installed") == 1 and "pip install tensorboard" in out
     assert not list(tmp_path.glob("QMIX_*")), "no TensorBoard run folder"
+
+
+def test_ctrl_c_during_train_saves_the_model_and_says_where(tmp_path, capsys, monkeypatch):
+    real_train = QMIX.train
+    calls = []
+
+    def train_then_interrupt(self, *args, **kwargs):  # Ctrl-C at the third gradient step
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real_train(self, *args, **kwargs)
+
+    monkeypatch.setattr(QMIX, "train", train_then_interrupt)
+    argv = ["train", "--policy", "MlpPolicy", "--total-timesteps", "20000", "--eval-episodes", "1", "--log-dir", str(tmp_path)]
+    assert main([*argv, "--progress"]) == 130
+    captured = capsys.readouterr()
+    path = tmp_path / "model.zip"
+    assert f"model saved to {path}" in captured.out and "Traceback" not in captured.err
+    model = QMIX.load(path)
+    assert 0 < model.num_timesteps < 20000  # the steps trained so far were kept
+
+
+def test_ctrl_c_during_benchmark_prints_one_line(tmp_path, capsys, monkeypatch):
+    from sb3_qmix.commands import benchmark
+
+    def interrupted(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("sb3_qmix.experiments.runner.run_suite", interrupted)
+    (tmp_path / "a.yaml").write_text("policy: MlpPolicy\n")
+    (tmp_path / "suite.yaml").write_text("experiments:\n  - config: a.yaml\n")
+    assert main(["benchmark", str(tmp_path / "suite.yaml"), "--runs-dir", str(tmp_path / "runs")]) == 130
+    assert capsys.readouterr().err.strip() == f"sb3-qmix benchmark: interrupted. {benchmark.INTERRUPTED}"

@@ -158,8 +158,11 @@ def test_interrupted_study_resumes_and_best_config_trains(tmp_path, monkeypatch,
             raise KeyboardInterrupt
 
     monkeypatch.setattr(tuning.TrialEvalCallback, "_evaluate", interrupt_trial_1)
-    with pytest.raises(KeyboardInterrupt):
-        main(command)
+    assert main(command) == 130
+    assert capsys.readouterr().err.strip().splitlines() == [
+        "sb3-qmix tune: interrupted. Run the same command again to resume the study: the trial that was running is "
+        "queued again."
+    ]  # one line, no traceback
     monkeypatch.setattr(tuning.TrialEvalCallback, "_evaluate", real_evaluate)
     storage = f"sqlite:///{out / 'study.db'}"
     study = optuna.load_study(study_name="tiny", storage=storage)

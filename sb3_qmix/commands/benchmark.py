@@ -6,6 +6,11 @@ import argparse
 import sys
 from pathlib import Path
 
+#: what Ctrl-C prints after "sb3-qmix benchmark: interrupted."
+INTERRUPTED = (
+    "Run the same command again to resume: finished runs are kept, unfinished ones restart from their last checkpoint."
+)
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``benchmark``.
@@ -42,7 +47,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )  # fmt: skip
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, train nothing")
     parser.add_argument("-v", "--verbose", action="store_true", help="print each evaluation and checkpoint")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, on_interrupt=INTERRUPTED)
     return parser
 
 

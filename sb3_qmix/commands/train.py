@@ -112,11 +112,36 @@ def _quiet_logger(model: Any, tensorboard_log: str | None, progress: bool, total
     return max(episodes // 10, 1)
 
 
+def _learn(model: Any, total_timesteps: int, callbacks: list[Any], progress: bool, log_interval: int) -> bool:
+    """Train, stopping cleanly on Ctrl-C (the progress bar is closed, the caller saves the model).
+
+    :param model: the model.
+    :param total_timesteps: env steps.
+    :param callbacks: the run's callbacks.
+    :param progress: show a progress bar (SB3's ``ProgressBarCallback``).
+    :param log_interval: episodes between ``rollout/`` logs.
+    :return: ``False`` when Ctrl-C stopped the training.
+    """
+    from stable_baselines3.common.callbacks import CallbackList, ProgressBarCallback
+
+    bar = ProgressBarCallback() if progress else None
+    try:
+        model.learn(total_timesteps, callback=CallbackList([*callbacks, *([bar] if bar else [])]), log_interval=log_interval)
+    except KeyboardInterrupt:
+        if bar is not None and hasattr(bar, "pbar"):
+            bar.pbar.close()  # an open bar fails at interpreter exit
+        return False
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the training job.
 
+    Ctrl-C stops the training, saves the model to ``LOG_DIR/model.zip`` and says so (as
+    rl-baselines3-zoo does); the final evaluation is skipped.
+
     :param args: parsed arguments.
-    :return: exit code (2: bad config).
+    :return: exit code (2: bad config, 130: interrupted, the model saved).
     """
     from sb3_qmix.experiments.config import ConfigError
 
@@ -127,7 +152,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     import torch as th
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_qmix.envs.mpe2_versions import is_simple_spread
     from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
@@ -168,7 +193,14 @@ def run(args: argparse.Namespace) -> int:
     )
     interval = _quiet_logger(model, tensorboard_log, args.progress, config.total_timesteps)
     start = time.perf_counter()
-    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=interval)
+    if not _learn(model, config.total_timesteps, callbacks, args.progress, interval):
+        model.save(path)
+        print(
+            f"\nInterrupted at step {model.num_timesteps} of {config.total_timesteps}: model saved to {path} "
+            f"(evaluate it: sb3-qmix eval {path}).",
+            flush=True,
+        )
+        return 130
     seconds = time.perf_counter() - start
     curve_seconds = seconds - curve.train_time if curve is not None else 0.0
     seconds -= curve_seconds  # training throughput, without the evaluation curve's episodes

@@ -6,6 +6,9 @@ import argparse
 import sys
 from pathlib import Path
 
+#: what Ctrl-C prints after "sb3-qmix tune: interrupted."
+INTERRUPTED = "Run the same command again to resume the study: the trial that was running is queued again."
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``tune``.
@@ -39,7 +42,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     parser.add_argument("--address", default=None, help="the Ray cluster (default: RAY_ADDRESS, else a new local one)")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per trial")
     parser.add_argument("-v", "--verbose", action="store_true", help="print each trial's evaluations")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, on_interrupt=INTERRUPTED)
     return parser
 
 

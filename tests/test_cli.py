@@ -153,10 +153,24 @@ def test_eval_bad_input_exit_codes(ensemble_model, tmp_path, capsys):
     assert main(["eval", str(ensemble_model), "--expert", "astar"]) == 2
     assert "--expert needs --threshold" in capsys.readouterr().err
     assert main(["eval", str(ensemble_model), "--n-agents", "5"]) == 2
-    assert "do not match the model's" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "do not match the model's" in err
+    assert "Fix: --n-agents 3 (the model has 3 agents" in err and "--n-agents asked for 5" in err  # not another env
     (tmp_path / "junk.zip").write_bytes(b"not a zip")
     assert main(["eval", str(tmp_path / "junk.zip")]) == 2
     assert "cannot load a QMIX model" in capsys.readouterr().err
+
+
+def test_eval_of_a_model_that_does_not_record_its_env_says_what_the_model_has(tmp_path, capsys):
+    pytest.importorskip("lbforaging")
+    from sb3_qmix import QMIX
+
+    path = tmp_path / "lbf.zip"  # saved through the Python API: no config.yaml beside it
+    QMIX("MlpPolicy", "lbforaging:Foraging-8x8-2p-2f-coop-v3", policy_kwargs=dict(hidden_dim=8)).save(path)
+    assert main(["eval", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert "simple_spread_v3 is only the default" in err and "--env as in training" in err
+    assert "the model has 2 agents" in err and "6 actions" in err
 
 
 def test_collect_then_finetune_from_the_command_line(tmp_path):

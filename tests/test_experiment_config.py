@@ -241,3 +241,39 @@ def test_the_papers_expert_configs_pin_the_papers_mechanism_not_the_recipe():
         assert kwargs["expert_batch_share"] is None and kwargs["protected_fraction"] == 0.0, name
     recipe = load_suite(CONFIGS / "expert_suite.yaml").experiments["astar"].expert.callback_kwargs
     assert recipe == {}, "the expert suite measures the callback's defaults"
+
+
+# ---------------------------------------------------------------------------------------------- hints that point the right way
+
+
+def test_hints_point_at_what_was_meant(tmp_path):
+    pytest.importorskip("lbforaging")
+    cases = [
+        # a typo in a gym id: the nearest registered id, not "give 'package.module:function'"
+        ("env: lbforaging:Foraging-8x8-2p-2f-coop-v9", r"Did you mean 'lbforaging:Foraging-8x8-2p-2f-coop-v3'\?"),
+        ("env: simple_sprad_v3", r"Did you mean 'simple_spread_v3'\?"),
+        # a key that differs only in case
+        ("env_kwargs: {n: 4}", r"unknown key 'env_kwargs\.n'\. Did you mean 'N'\?"),
+        ("env_kwargs: {n: 4}\nvectorized: false", r"unknown key 'env_kwargs\.n'\. Did you mean 'N'\?"),
+        # a learning rate that is neither a number nor a schedule: both forms named
+        ("algorithm: {learning_rate: fast}", r"must be a number \(e\.g\. 5\.0e-4\) or a linear schedule \{start: "),
+    ]
+    for text, message in cases:
+        with pytest.raises(ConfigError, match=message):
+            load_config(write(tmp_path, text))
+    with pytest.raises(ConfigError) as exc:
+        load_config(write(tmp_path, "env: lbforaging:Foraging-8x8-2p-2f-coop-v9"))
+    assert "package.module:function" not in str(exc.value)
+
+
+def test_an_old_mpe2_name_is_one_behaviour_in_configs_and_python():
+    from sb3_qmix.envs.make import env_factory
+    from sb3_qmix.envs.mpe2_versions import mpe2_names, resolve_mpe2_name
+
+    other = next((n for n in ("simple_tag_v3", "simple_tag_v4") if n not in mpe2_names()), None)
+    if other is None or resolve_mpe2_name(other) is None:
+        pytest.skip("the installed mpe2 has both simple_tag versions")
+    with pytest.warns(UserWarning, match="using 'simple_tag_v"):
+        env_factory(other)  # Python builds the installed version, with a warning ...
+    config = config_from_dict({"env": other, "policy": "MlpPolicy"})  # ... and so does a config (the CLI's path)
+    assert config.env == other

@@ -70,42 +70,67 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return parser
 
 
+class EvalError(Exception):
+    """A bad input of ``sb3-qmix eval``: the message says what and how to fix it.
+
+    :param message: the message.
+    :param code: the exit code (2: bad input, 1: a missing package or display).
+    """
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code
+
+
 def run(args: argparse.Namespace) -> int:
     """Evaluate.
 
     :param args: parsed arguments.
-    :return: exit code (2: bad input).
+    :return: exit code (2: bad input, 1: a missing package or display).
     """
+    try:
+        _check_args(args)
+        import torch as th
 
-    def fail(message: str) -> int:
-        print(f"sb3-qmix eval: error: {message}", file=sys.stderr)
-        return 2
+        th.set_num_threads(args.threads)
+        model = _load_model(args.model)
+        env, env_name, env_kwargs = _make_env(args, model)
+        _evaluate(args, model, env, env_name, env_kwargs)
+    except EvalError as exc:
+        print(f"sb3-qmix eval: error: {exc}", file=sys.stderr)
+        return exc.code
+    return 0
 
+
+def _check_args(args: argparse.Namespace) -> None:
     if not os.path.isfile(args.model):
-        return fail(f"{args.model}: no such file. Fix: give a model.zip saved by `sb3-qmix train` or `benchmark`.")
+        raise EvalError(f"{args.model}: no such file. Fix: give a model.zip saved by `sb3-qmix train` or `benchmark`.")
     if args.expert is not None and args.threshold is None:
-        return fail("--expert needs --threshold (the uncertainty above which the expert acts; eval prints the model's).")
+        raise EvalError("--expert needs --threshold (the uncertainty above which the expert acts; eval prints the model's).")
     if args.episodes < 1 or args.fps <= 0 or (args.render_steps is not None and args.render_steps < 1):
-        return fail("--episodes and --render-steps must be >= 1 and --fps > 0.")
+        raise EvalError("--episodes and --render-steps must be >= 1 and --fps > 0.")
 
-    import numpy as np
-    import torch as th
 
-    from sb3_qmix.envs import make_ma_vec_env
-    from sb3_qmix.envs.mpe2_versions import is_simple_spread
-    from sb3_qmix.experiments.build import make_planner
-    from sb3_qmix.experiments.config import ExpertSettings
-    from sb3_qmix.experiments.evaluation import mean_return
-    from sb3_qmix.experiments.rendering import UncertaintyGatedPolicy, record_episode_gif
+def _load_model(path: str) -> Any:
     from sb3_qmix.qmix import QMIX
 
-    th.set_num_threads(args.threads)
     try:
-        model = QMIX.load(args.model, device="cpu")
+        return QMIX.load(path, device="cpu")
     except Exception as exc:  # noqa: BLE001 (a zip that is not a QMIX model)
-        return fail(f"{args.model}: cannot load a QMIX model ({type(exc).__name__}: {exc}).")
+        raise EvalError(f"{path}: cannot load a QMIX model ({type(exc).__name__}: {exc}).") from None
+
+
+def _make_env(args: argparse.Namespace, model: Any) -> tuple[Any, str, dict[str, Any]]:
+    """The evaluation env: ``--env``, else the run's ``config.yaml``, else the default; checked against the model.
+
+    :return: the env (one slot), its name and kwargs.
+    """
+    from sb3_qmix.envs import make_ma_vec_env
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
+
     obs_space: Any = model.observation_space  # the adapter's Dict space
-    n_agents = int(obs_space["obs"].shape[0])
+    n_agents, obs_dim = (int(n) for n in obs_space["obs"].shape)
+    n_actions = int(obs_space["action_mask"].shape[1])
     saved = saved_env(args.model) if args.env is None else None
     env_name, env_kwargs = (saved[0], saved[1]) if saved else (args.env or DEFAULT_ENV, {})
     if saved:
@@ -115,37 +140,55 @@ def run(args: argparse.Namespace) -> int:
     try:
         env = make_ma_vec_env(env_name, n_envs=1, seed=args.seed, env_kwargs=env_kwargs)
     except (ValueError, TypeError) as exc:
-        return fail(str(exc))
+        raise EvalError(str(exc)) from None
     env_space: Any = env.observation_space
     for key, what in (("obs", "observations"), ("action_mask", "actions")):
         if env_space[key].shape != obs_space[key].shape:
-            fix = "--env / --n-agents as in training"
-            if args.env is None and saved is None:  # nothing said which env: the default was a guess
-                fix = (
-                    f"--env as in training ({env_name} is only the default: the model does not record its env and "
-                    f"there is no {RUN_CONFIG} next to it), e.g. --env lbforaging:Foraging-8x8-2p-2f-coop-v3"
-                )
             env.close()
-            return fail(
+            model_has = f"the model has {n_agents} agents, {obs_dim} observation features and {n_actions} actions"
+            if args.n_agents is not None and args.n_agents != n_agents:
+                fix = f"--n-agents {n_agents} ({model_has}; --n-agents asked for {args.n_agents})"
+            elif args.env is None and saved is None:  # nothing said which env: the default was a guess
+                fix = (
+                    f"--env as in training, with --n-agents {n_agents} for simple_spread ({model_has}; {env_name} is "
+                    f"only the default: the model does not record its env and there is no {RUN_CONFIG} next to it)"
+                )
+            else:
+                fix = f"--env / --n-agents as in training ({model_has})"
+            raise EvalError(
                 f"the {env_name} env's {what} {env_space[key].shape} do not match the model's {obs_space[key].shape} "
                 f"(agents, {'features' if key == 'obs' else 'actions'}). Fix: {fix}."
             )
-    planner = None
-    if args.expert is not None:  # built before any episode, so a planner for another env fails at once
-        llm_kwargs = {k: v for k, v in (("mode", args.expert_mode), ("adapter", args.adapter)) if v is not None}
-        settings = ExpertSettings(args.expert, llm_kwargs if args.expert == "llm" else {})
-        try:
-            planner = make_planner(settings, seed=args.seed, env=env)  # the task adapter is the env's
-        except ImportError as exc:
-            print(f"sb3-qmix eval: error: {exc}", file=sys.stderr)
-            env.close()
-            return 1
-        except (TypeError, ValueError) as exc:
-            env.close()
-            return fail(f"--expert {args.expert} cannot plan for {env_name}: {exc}")
+    return env, env_name, env_kwargs
+
+
+def _make_expert(args: argparse.Namespace, env: Any, env_name: str) -> Any:
+    """The ``--expert`` planner, built for the env before any episode (a planner for another env fails at once)."""
+    from sb3_qmix.experiments.build import make_planner
+    from sb3_qmix.experiments.config import ExpertSettings
+
+    if args.expert is None:
+        return None
+    llm_kwargs = {k: v for k, v in (("mode", args.expert_mode), ("adapter", args.adapter)) if v is not None}
+    settings = ExpertSettings(args.expert, llm_kwargs if args.expert == "llm" else {})
+    try:
+        return make_planner(settings, seed=args.seed, env=env)  # the task adapter is the env's
+    except ImportError as exc:
+        env.close()
+        raise EvalError(str(exc), code=1) from None
+    except (TypeError, ValueError) as exc:
+        env.close()
+        raise EvalError(f"--expert {args.expert} cannot plan for {env_name}: {exc}") from None
+
+
+def _evaluate(args: argparse.Namespace, model: Any, env: Any, env_name: str, env_kwargs: dict[str, Any]) -> None:
+    """Print the model's return, with the expert's when there is one, then render ``--render``."""
+    from sb3_qmix.experiments.evaluation import mean_return
+    from sb3_qmix.experiments.rendering import UncertaintyGatedPolicy
+
+    planner = _make_expert(args, env, env_name)
     mean, std = mean_return(model, env, args.episodes)
     print(f"QMIX: team return {mean:.2f} ± {std:.2f} over {args.episodes} episodes of {env_name}")
-
     policy = UncertaintyGatedPolicy(model)
     if planner is not None:
         if model.ensemble is None:
@@ -159,25 +202,32 @@ def run(args: argparse.Namespace) -> int:
         )
     env.close()
     if args.render:
-        steps = {} if args.render_steps is None else {"max_steps": args.render_steps}
-        try:
-            recording = record_episode_gif(
-                policy, env_name, args.render, env_kwargs=env_kwargs, seed=args.seed, fps=args.fps, **steps
-            )
-        except (ImportError, RuntimeError) as exc:  # no Pillow, or no display / EGL to draw with
-            print(f"sb3-qmix eval: error: {exc}", file=sys.stderr)
-            return 1
-        except ValueError as exc:
-            return fail(str(exc))
-        print(
-            f"wrote {recording.path}: {recording.n_frames} frames, team return {recording.team_return:.2f}, "
-            f"expert steps {recording.expert_steps or 'none'}"
+        _render(args, model, policy, env_name, env_kwargs)
+
+
+def _render(args: argparse.Namespace, model: Any, policy: Any, env_name: str, env_kwargs: dict[str, Any]) -> None:
+    """Write one episode as a GIF and print the ensemble uncertainty it saw."""
+    import numpy as np
+
+    from sb3_qmix.experiments.rendering import record_episode_gif
+
+    steps = {} if args.render_steps is None else {"max_steps": args.render_steps}
+    try:
+        recording = record_episode_gif(
+            policy, env_name, args.render, env_kwargs=env_kwargs, seed=args.seed, fps=args.fps, **steps
         )
-        if recording.uncertainty and model.ensemble is not None:
-            u = np.asarray(recording.uncertainty)
-            p50, p80, p90 = np.quantile(u, [0.5, 0.8, 0.9])
-            print(
-                f"ensemble uncertainty in that episode: mean {u.mean():.3g}, percentiles 50/80/90 "
-                f"{p50:.3g} / {p80:.3g} / {p90:.3g}, max {u.max():.3g}"
-            )
-    return 0
+    except (ImportError, RuntimeError) as exc:  # no Pillow, or no display / EGL to draw with
+        raise EvalError(str(exc), code=1) from None
+    except ValueError as exc:
+        raise EvalError(str(exc)) from None
+    print(
+        f"wrote {recording.path}: {recording.n_frames} frames, team return {recording.team_return:.2f}, "
+        f"expert steps {recording.expert_steps or 'none'}"
+    )
+    if recording.uncertainty and model.ensemble is not None:
+        u = np.asarray(recording.uncertainty)
+        p50, p80, p90 = np.quantile(u, [0.5, 0.8, 0.9])
+        print(
+            f"ensemble uncertainty in that episode: mean {u.mean():.3g}, percentiles 50/80/90 "
+            f"{p50:.3g} / {p80:.3g} / {p90:.3g}, max {u.max():.3g}"
+        )

@@ -114,22 +114,26 @@ _PLANNER_EXCLUDED = {"self"}
 # ---------------------------------------------------------------------------------------------
 
 
-def _env_names() -> list[str]:
-    from sb3_qmix.envs.make import BUILTIN_ENVS
-    from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, mpe2_names
-
-    return sorted(BUILTIN_ENVS) + sorted({*mpe2_names(), *SIMPLE_SPREAD_NAMES})  # both mpe2 lines' simple_spread
-
-
 def _env_params(env: str) -> dict[str, inspect.Parameter] | None:
     """Keyword arguments the env factory takes (``None``: unknown, e.g. a ``**kwargs`` factory)."""
+    import warnings
+
     from sb3_qmix.envs.make import env_factory
 
-    factory = env_factory(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # an mpe2 name of another release: building the env warns
+        factory = env_factory(env)
     params = signature_params(factory, {"self"})
     if params or not any(p.kind == inspect.Parameter.VAR_KEYWORD for p in inspect.signature(factory).parameters.values()):
         return params
-    raw = getattr(importlib.import_module(factory.__module__), "raw_env", None)  # mpe2: parallel_env(**kwargs) -> raw_env
+    # mpe2: parallel_env(**kwargs) is PettingZoo's wrapper (in pettingzoo.utils.conversions) around raw_env
+    from sb3_qmix.envs.mpe2_versions import resolve_mpe2_name
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        installed = resolve_mpe2_name(env) if ":" not in env else None
+    module = importlib.import_module(f"mpe2.{installed}" if installed else factory.__module__)
+    raw = getattr(module, "raw_env", None)
     return signature_params(raw, {"self"}) if raw is not None else None
 
 
@@ -296,8 +300,10 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     env = data.get("env", config.env)
     if not isinstance(env, str):
         raise ConfigError(f"{file}: 'env' must be a string, got {env!r}.")
-    if ":" not in env:
-        check_choice(env, _env_names(), file, "env")
+    from sb3_qmix.envs.suggest import is_known_env_name, known_env_names, unknown_gym_id_message
+
+    if ":" not in env and not is_known_env_name(env):  # another mpe2 release's name builds, as in Python
+        check_choice(env, known_env_names(), file, "env")
     config.env = env
     config.env_kwargs = mapping(data.get("env_kwargs"), file, "env_kwargs")
     config.n_envs = None if data.get("n_envs") is None else as_int(data["n_envs"], file, "n_envs", minimum=1)
@@ -313,19 +319,21 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     try:
         env_params = _env_params(env)
     except ValueError as exc:
-        raise ConfigError(f"{file}: 'env': {exc}") from None
+        raise ConfigError(f"{file}: 'env': {unknown_gym_id_message(env) or exc}", key="env") from None
     if uses_vec:
         from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
         vec_params = signature_params(VecSimpleSpread.__init__, {"self", "n_envs", "reward_aggregation", "seed"})
         allowed_env = sorted([*vec_params, "continuous_actions"])
         for key in config.env_kwargs:
-            if key not in allowed_env:
+            if key not in allowed_env and env_params is not None and key in env_params:
                 raise unknown_key(
                     file, "env_kwargs", key, allowed_env,
                     " (the batched VecSimpleSpread takes fewer keyword arguments than mpe2; set 'vectorized: false' "
-                    "to step mpe2's env with them)",
+                    "to step mpe2's env with them)", suggest=False,
                 )  # fmt: skip
+            if key not in allowed_env:
+                raise unknown_key(file, "env_kwargs", key, allowed_env)
     if env_params is not None:
         for key, value in config.env_kwargs.items():
             if key not in env_params:
@@ -372,6 +380,12 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
             )
         if key == "learning_rate" and isinstance(value, Mapping):  # {start, end, end_fraction}: linear decay
             algorithm[key] = check_linear_schedule(value, file, "algorithm.learning_rate")
+        elif key == "learning_rate" and not is_number(value):
+            raise ConfigError(
+                f"{file}: 'algorithm.learning_rate' must be a number (e.g. 5.0e-4) or a linear schedule "
+                f"{{start: 2.0e-3, end: 2.0e-5}} (optionally with end_fraction), got {value!r}.",
+                key="algorithm.learning_rate",
+            )
         else:
             algorithm[key] = check_value(value, qmix_params[key], file, f"algorithm.{key}")
     if "mixer" in algorithm:

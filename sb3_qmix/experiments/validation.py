@@ -8,7 +8,6 @@ parameter's default (or, for a ``None`` default, its annotation).
 
 from __future__ import annotations
 
-import difflib
 import inspect
 from collections.abc import Mapping
 from typing import Any
@@ -27,9 +26,11 @@ class ConfigError(ValueError):
 
 
 def did_you_mean(key: str, allowed: list[str]) -> str:
-    """:return: ``" Did you mean 'x'?"`` for the closest allowed key, or ``""``."""
-    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
-    return f" Did you mean {close[0]!r}?" if close else ""
+    """:return: ``" Did you mean 'x'?"`` for the closest allowed key (equal up to case first: ``n`` -> ``N``), or ``""``."""
+    from sb3_qmix.envs.suggest import nearest  # imported when an error is being written
+
+    close = nearest(str(key), [str(a) for a in allowed])
+    return f" Did you mean {close!r}?" if close else ""
 
 
 def unknown_key(file: str, where: str, key: str, allowed: list[str], hint: str = "", suggest: bool = True) -> ConfigError:

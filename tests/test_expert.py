@@ -264,7 +264,7 @@ def test_plan_horizon_keeps_an_env_with_the_expert_and_ends_with_the_episode():
     )
     high_once = [np.array([5.0, 0.0])] + [np.zeros(2)] * 5
     flags = np.array([drive(model, u) for u in high_once])
-    np.testing.assert_array_equal(flags[:, 0], [1, 1, 1, 1, 0, 0]), "4 steps from one threshold crossing"
+    np.testing.assert_array_equal(flags[:, 0], [1, 1, 1, 1, 0, 0], err_msg="4 steps from one threshold crossing")
     assert not flags[:, 1].any() and cb.n_plans == 1 and cb.n_queries == 4
 
     drive(model, np.array([5.0, 0.0]))  # a new plan...
@@ -654,7 +654,11 @@ def test_head_ensemble_trains_every_member_and_leaves_the_main_update_unchanged(
     for size, kind in ((1, "mixers"), (3, "heads")):
         model = qmix(ensemble_size=size, seed=5, ensemble_type=kind)
         if size > 1:
-            before = model.ensemble.heads.weight.detach().clone()
+            ensemble = model.ensemble
+            with th.no_grad():  # every member starts as member 0: only their own bootstrap data can set them apart
+                for param in [*ensemble.parameters()]:
+                    param.copy_(param[:1].expand_as(param))
+            before = ensemble.heads.weight.detach().clone()
         model.learn(300)
         runs.append((model.replay_buffer.actions.copy(), th.nn.utils.parameters_to_vector(model.policy.online_parameters())))
     np.testing.assert_array_equal(runs[0][0], runs[1][0])
@@ -663,7 +667,8 @@ def test_head_ensemble_trains_every_member_and_leaves_the_main_update_unchanged(
     obs = model.get_env().reset()
     uncertainty = model.predict_uncertainty(obs)
     assert uncertainty.shape == (2,) and (uncertainty > 0).all()
-    # the heads give each member its own agent utilities: members disagree about single agents' actions
+    # the heads give each member its own agent utilities: members that started equal now disagree about single
+    # agents' actions, because each trained on its own bootstrap draw of the episodes
     feats, _ = model.policy.agent_net.features(th.as_tensor(obs["obs"]))
     with th.no_grad():
         q = model.ensemble.heads(feats.expand(3, *feats.shape))  # (K, n_envs, N, A)

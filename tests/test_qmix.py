@@ -99,7 +99,7 @@ def test_recurrent_predict_carries_and_resets_hidden_state():
     _, h2 = model.predict(obs, state=h1, deterministic=True)
     assert not np.allclose(h1, h2), "the hidden state is carried"
     _, h_reset = model.predict(obs, state=h2, episode_start=np.array([True]), deterministic=True)
-    np.testing.assert_allclose(h_reset, h1, atol=1e-6), "episode_start zeroes the hidden state"
+    np.testing.assert_allclose(h_reset, h1, atol=1e-6, err_msg="episode_start zeroes the hidden state")
     lstm = QMIX("RnnPolicy", spread(), policy_kwargs=dict(hidden_dim=16, rnn_type="lstm"), learning_starts=50)
     _, h = lstm.predict(obs)
     assert h.shape == (1, 2, 32), "LSTM carries [h | c]"

@@ -21,13 +21,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "train",
         help="train QMIX (default: AttnPolicy on simple_spread N=3) and save it",
         description="Train QMIX, print progress and the final evaluation (team return over --eval-episodes "
-        "episodes of the real mpe2 env, beside a random and a scripted Hungarian policy), save the model. "
+        "episodes of the env itself: mpe2's, not the batched VecSimpleSpread port, or the gymnasium env of a "
+        "module:gym_id; beside a random policy and, on simple_spread, the scripted Hungarian one), save the model. "
         "Without CONFIG the built-in config is used (AttnPolicy, simple_spread N=3, 200k steps); a CONFIG.yaml "
         "(see examples/configs/) replaces it, and the flags below override either. The evaluation curve goes "
         "to LOG_DIR/eval.csv.",
     )
     parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml", help="experiment config (YAML)")
-    parser.add_argument("--env", default=None, help="mpe2 name, built-in name or package.module:factory")
+    parser.add_argument(
+        "--env", default=None,
+        help="mpe2 name, built-in name, package.module:factory, or module:gym_id for a gymnasium multi-agent env "
+        "(e.g. lbforaging:Foraging-8x8-2p-2f-coop-v3, rware:rware-tiny-2ag-v2)",
+    )  # fmt: skip
     parser.add_argument("--n-agents", type=int, default=None, help="N for simple_spread (default 3)")
     parser.add_argument("--policy", default=None, choices=POLICIES, help="agent network (built-in config: AttnPolicy)")
     parser.add_argument("--total-timesteps", type=int, default=None, help="env steps (built-in config: 200000)")

@@ -22,7 +22,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         description="Sample the search space of CONFIG.yaml's 'tune' block with Optuna (TPE), train each trial for "
         "the config's total_timesteps, prune trials whose evaluation curve falls below the median, and write the "
         "best trial's config to OUT_DIR/best.yaml (sb3-qmix train takes it). The study lives in --storage: run the "
-        "same command again to resume it; --trials counts the study's finished trials. Needs the optuna extra: "
+        "same command again to resume it; --trials counts the study's finished trials. Each trial must train long "
+        "enough to learn (past learning_starts, tens of thousands of steps on simple_spread): a shorter budget ranks "
+        "policies that all score like random play. Needs the optuna extra: "
         "pip install 'sb3_qmix[optuna]'.",
     )
     parser.add_argument("config", metavar="CONFIG.yaml", help="experiment config with a 'tune' block")

@@ -26,8 +26,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from sb3_qmix.experiments.config import load_suite  # noqa: E402
 from sb3_qmix.experiments.runner import RESULT_FILE, run_dir_of, run_suite  # noqa: E402
+from sb3_qmix.experiments.suite import load_suite  # noqa: E402
 
 SUITE = ROOT / "examples" / "configs" / "real_envs_suite.yaml"
 ARMS = ("qmix", "qmix_expert", "control_random")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 
 import pytest
@@ -12,9 +13,9 @@ from sb3_qmix.experiments.config import (
     ConfigError,
     config_from_dict,
     load_config,
-    load_suite,
     merge,
 )
+from sb3_qmix.experiments.suite import load_suite
 
 CONFIGS = Path(__file__).resolve().parent.parent / "examples" / "configs"
 SHIPPED = sorted(p.name for p in CONFIGS.glob("*.yaml") if not p.name.endswith("_suite.yaml"))
@@ -271,8 +272,10 @@ def test_an_old_mpe2_name_is_one_behaviour_in_configs_and_python():
     from sb3_qmix.envs.mpe2_versions import mpe2_names, resolve_mpe2_name
 
     other = next((n for n in ("simple_tag_v3", "simple_tag_v4") if n not in mpe2_names()), None)
-    if other is None or resolve_mpe2_name(other) is None:
-        pytest.skip("the installed mpe2 has both simple_tag versions")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        if other is None or resolve_mpe2_name(other) is None:
+            pytest.skip("the installed mpe2 has both simple_tag versions")
     with pytest.warns(UserWarning, match="using 'simple_tag_v"):
         env_factory(other)  # Python builds the installed version, with a warning ...
     config = config_from_dict({"env": other, "policy": "MlpPolicy"})  # ... and so does a config (the CLI's path)

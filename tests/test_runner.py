@@ -16,9 +16,9 @@ import pytest
 from sb3_qmix.cli import main
 from sb3_qmix.experiments import checkpoints
 from sb3_qmix.experiments.checkpoints import latest_checkpoint
-from sb3_qmix.experiments.config import load_suite
 from sb3_qmix.experiments.evaluation import read_curve
 from sb3_qmix.experiments.runner import run_suite
+from sb3_qmix.experiments.suite import load_suite
 
 # 8 VecSimpleSpread worlds x 25-step episodes: 200 env steps per episode boundary.
 TINY = """

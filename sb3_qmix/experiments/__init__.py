@@ -23,7 +23,7 @@ _LAZY = {
     "latest_checkpoint": "sb3_qmix.experiments.checkpoints",
     "run_suite": "sb3_qmix.experiments.runner",
     "make_launcher": "sb3_qmix.experiments.launchers",
-    "TuneSettings": "sb3_qmix.experiments.search_space",
+    "TuneSettings": "sb3_qmix.experiments.settings",
     "tune": "sb3_qmix.experiments.tuning",
     "make_report": "sb3_qmix.experiments.plotting",
     "UncertaintyGatedPolicy": "sb3_qmix.experiments.rendering",

@@ -72,7 +72,7 @@ from sb3_qmix.experiments.validation import (
 )
 from sb3_qmix.experiments.yaml_io import parse_value, read_yaml, write_yaml
 
-__all__ = [  # what this module offered before the split stays importable from it (and Suite, load_suite below)
+__all__ = [  # what this module offered before the split stays importable from it (Suite, load_suite: see __getattr__)
     "DEFAULT_CONFIG", "PLANNERS", "POLICIES", "TOP_LEVEL_KEYS", "CheckpointSettings", "ConfigError", "EvalSettings",
     "ExperimentConfig", "ExpertSettings", "config_from_dict", "load_config", "merge",
     "parse_value", "read_yaml", "save_config", "write_yaml",
@@ -414,7 +414,7 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     if data.get("tune") is not None:
         from sb3_qmix.experiments.search_space import tune_settings
 
-        config.tune = tune_settings(data["tune"], {k: v for k, v in data.items() if k != "tune"}, file)
+        config.tune = tune_settings(data["tune"], {k: v for k, v in data.items() if k != "tune"}, file, config_from_dict)
     return config
 
 
@@ -482,9 +482,16 @@ def save_config(config: ExperimentConfig, path: str | os.PathLike[str]) -> None:
 
 
 def __getattr__(name: str) -> Any:
-    # Suites moved to sb3_qmix.experiments.suite, which imports this module: resolved on first use.
+    # Suites moved to sb3_qmix.experiments.suite, which imports this module. The old names still resolve (on
+    # first use, so that this module imports nothing back), with a warning naming the new home.
     if name in ("Suite", "load_suite", "SUITE_KEYS", "EXPERIMENT_KEYS"):
-        from sb3_qmix.experiments import suite
+        import importlib
+        import warnings
 
-        return getattr(suite, name)
+        warnings.warn(
+            f"sb3_qmix.experiments.config.{name} moved: import it from sb3_qmix.experiments.suite (or sb3_qmix.experiments).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(importlib.import_module("sb3_qmix.experiments.suite"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,5 +1,9 @@
 """The search space of ``sb3-qmix tune``: a ``tune`` block in the experiment config, validated with it.
 
+The block's dataclasses (:class:`~sb3_qmix.experiments.settings.TuneSettings`,
+:class:`~sb3_qmix.experiments.settings.Param`) live with the other blocks' in
+:mod:`~sb3_qmix.experiments.settings`; this module reads and checks the block.
+
 .. code-block:: yaml
 
     tune:
@@ -24,11 +28,14 @@ are integers); a list is a set of choices (numbers, strings, booleans or null).
 from __future__ import annotations
 
 import copy
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
 from typing import Any
 
+from sb3_qmix.experiments.settings import Param, TuneSettings
 from sb3_qmix.experiments.validation import ConfigError, as_int, check_choice, check_keys, is_int, is_number, mapping
+
+#: checks config data as a whole (``config_from_dict``, passed in by the config module: no import back to it)
+Validate = Callable[[Mapping[str, Any], str], Any]
 
 TUNE_KEYS = {
     "search_space": "dotted config keys -> {low, high[, log, step, type]} or a list of choices",
@@ -43,86 +50,6 @@ SAMPLERS = ("tpe", "random")
 PRUNERS = ("median", "none")
 # Keys a trial cannot change: they name or locate the config, or would nest a study in a trial.
 _NOT_TUNABLE = ("base", "name", "description", "tune")
-
-
-@dataclass
-class Param:
-    """One dimension of the search space.
-
-    :param key: the dotted config key (``algorithm.learning_rate``).
-    :param kind: ``"float"``, ``"int"`` or ``"categorical"``.
-    :param low: lower end of a range.
-    :param high: upper end of a range (included).
-    :param log: sample the range on a log scale.
-    :param step: grid step of the range (``None``: continuous floats, 1 for ints).
-    :param choices: the values of a categorical dimension.
-    """
-
-    key: str
-    kind: str
-    low: float | None = None
-    high: float | None = None
-    log: bool = False
-    step: float | None = None
-    choices: list[Any] | None = None
-
-    def suggest(self, trial: Any) -> Any:
-        """Sample this dimension with an Optuna trial (``trial.suggest_*``, named by the key).
-
-        :param trial: an ``optuna.Trial``.
-        :return: the value.
-        """
-        if self.kind == "categorical":
-            return trial.suggest_categorical(self.key, self.choices)
-        if self.kind == "int":
-            return trial.suggest_int(self.key, int(self.low), int(self.high), step=int(self.step or 1), log=self.log)
-        return trial.suggest_float(self.key, float(self.low), float(self.high), step=self.step, log=self.log)
-
-    def to_dict(self) -> Any:
-        """:return: the YAML form (a list of choices, or the range mapping)."""
-        if self.kind == "categorical":
-            return list(self.choices or [])
-        out: dict[str, Any] = {"type": self.kind, "low": self.low, "high": self.high}
-        if self.log:
-            out["log"] = True
-        if self.step is not None:
-            out["step"] = self.step
-        return out
-
-
-@dataclass
-class TuneSettings:
-    """A validated ``tune`` block.
-
-    :param search_space: the dimensions, by dotted key.
-    :param sampler: ``"tpe"`` or ``"random"``.
-    :param seed: the sampler's seed.
-    :param pruner: ``"median"`` or ``"none"``.
-    :param n_startup_trials: random trials before TPE, and trials before any is pruned.
-    :param n_warmup_steps: env steps before a trial can be pruned (``None``: a third of the budget).
-    """
-
-    search_space: dict[str, Param] = field(default_factory=dict)
-    sampler: str = "tpe"
-    seed: int | None = 0
-    pruner: str = "median"
-    n_startup_trials: int = 5
-    n_warmup_steps: int | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """:return: the YAML form of the block (what :func:`tune_settings` reads back)."""
-        return {
-            "search_space": {key: param.to_dict() for key, param in self.search_space.items()},
-            "sampler": self.sampler,
-            "seed": self.seed,
-            "pruner": self.pruner,
-            "n_startup_trials": self.n_startup_trials,
-            "n_warmup_steps": self.n_warmup_steps,
-        }
-
-    def suggest(self, trial: Any) -> dict[str, Any]:
-        """:return: one value per dimension, sampled with an Optuna trial (dotted keys)."""
-        return {key: param.suggest(trial) for key, param in self.search_space.items()}
 
 
 def set_dotted(data: dict[str, Any], dotted: str, value: Any) -> None:
@@ -190,10 +117,8 @@ def _param(key: str, spec: Any, file: str) -> Param:
     return Param(key, kind, low=low, high=high, log=log, step=step)
 
 
-def _check_key_fits(param: Param, data: Mapping[str, Any], file: str) -> None:
+def _check_key_fits(param: Param, data: Mapping[str, Any], file: str, validate: Validate) -> None:
     """Validate the config with each end of the range (or each choice) in place of the key."""
-    from sb3_qmix.experiments.config import config_from_dict
-
     root = param.key.split(".")[0]
     if root in _NOT_TUNABLE or not all(param.key.split(".")):
         raise ConfigError(
@@ -204,7 +129,7 @@ def _check_key_fits(param: Param, data: Mapping[str, Any], file: str) -> None:
     values = param.choices if param.kind == "categorical" else [param.low, param.high]
     for value in values or []:
         try:
-            config_from_dict(apply_params(data, {param.key: value}), file)
+            validate(apply_params(data, {param.key: value}), file)
         except ConfigError as exc:
             message = str(exc).removeprefix(f"{file}: ")
             raise ConfigError(
@@ -212,12 +137,14 @@ def _check_key_fits(param: Param, data: Mapping[str, Any], file: str) -> None:
             ) from None
 
 
-def tune_settings(raw: Any, data: Mapping[str, Any], file: str) -> TuneSettings:
+def tune_settings(raw: Any, data: Mapping[str, Any], file: str, validate: Validate) -> TuneSettings:
     """Validate a ``tune`` block against the config it is part of.
 
     :param raw: the block's data.
     :param data: the rest of the config (``base`` resolved), which each search-space key must fit.
     :param file: how errors name the config.
+    :param validate: ``validate(data, file)`` checks a whole config
+        (:func:`~sb3_qmix.experiments.config.config_from_dict`, which passes itself).
     :return: the settings.
     :raises ConfigError: on an unknown key (with the closest one), a bad range or choice, or a
         search-space key that the config does not take.
@@ -234,7 +161,7 @@ def tune_settings(raw: Any, data: Mapping[str, Any], file: str) -> TuneSettings:
     settings = TuneSettings()
     for key, spec in space.items():
         param = _param(str(key), spec, file)
-        _check_key_fits(param, data, file)
+        _check_key_fits(param, data, file, validate)
         settings.search_space[str(key)] = param
     settings.sampler = raw.get("sampler", settings.sampler)
     check_choice(settings.sampler, SAMPLERS, file, "tune.sampler")

@@ -4,13 +4,10 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from sb3_qmix.experiments.validation import ConfigError
 from sb3_qmix.experiments.yaml_io import plain as _plain
-
-if TYPE_CHECKING:
-    from sb3_qmix.experiments.search_space import TuneSettings
 
 #: expert planner names and the classes they build (module path, class name)
 PLANNERS: dict[str, tuple[str, str]] = {
@@ -23,6 +20,86 @@ PLANNERS: dict[str, tuple[str, str]] = {
     "lbf": ("sb3_qmix.planners.lbf", "LbfPlanner"),
 }
 POLICIES = ("AttnPolicy", "MlpPolicy", "RnnPolicy")  # QMIX.policy_aliases
+
+
+@dataclass
+class Param:
+    """One dimension of the search space.
+
+    :param key: the dotted config key (``algorithm.learning_rate``).
+    :param kind: ``"float"``, ``"int"`` or ``"categorical"``.
+    :param low: lower end of a range.
+    :param high: upper end of a range (included).
+    :param log: sample the range on a log scale.
+    :param step: grid step of the range (``None``: continuous floats, 1 for ints).
+    :param choices: the values of a categorical dimension.
+    """
+
+    key: str
+    kind: str
+    low: float | None = None
+    high: float | None = None
+    log: bool = False
+    step: float | None = None
+    choices: list[Any] | None = None
+
+    def suggest(self, trial: Any) -> Any:
+        """Sample this dimension with an Optuna trial (``trial.suggest_*``, named by the key).
+
+        :param trial: an ``optuna.Trial``.
+        :return: the value.
+        """
+        if self.kind == "categorical":
+            return trial.suggest_categorical(self.key, self.choices)
+        if self.kind == "int":
+            return trial.suggest_int(self.key, int(self.low), int(self.high), step=int(self.step or 1), log=self.log)
+        return trial.suggest_float(self.key, float(self.low), float(self.high), step=self.step, log=self.log)
+
+    def to_dict(self) -> Any:
+        """:return: the YAML form (a list of choices, or the range mapping)."""
+        if self.kind == "categorical":
+            return list(self.choices or [])
+        out: dict[str, Any] = {"type": self.kind, "low": self.low, "high": self.high}
+        if self.log:
+            out["log"] = True
+        if self.step is not None:
+            out["step"] = self.step
+        return out
+
+
+@dataclass
+class TuneSettings:
+    """A validated ``tune`` block.
+
+    :param search_space: the dimensions, by dotted key.
+    :param sampler: ``"tpe"`` or ``"random"``.
+    :param seed: the sampler's seed.
+    :param pruner: ``"median"`` or ``"none"``.
+    :param n_startup_trials: random trials before TPE, and trials before any is pruned.
+    :param n_warmup_steps: env steps before a trial can be pruned (``None``: a third of the budget).
+    """
+
+    search_space: dict[str, Param] = field(default_factory=dict)
+    sampler: str = "tpe"
+    seed: int | None = 0
+    pruner: str = "median"
+    n_startup_trials: int = 5
+    n_warmup_steps: int | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """:return: the YAML form of the block (what :func:`~sb3_qmix.experiments.search_space.tune_settings` reads back)."""
+        return {
+            "search_space": {key: param.to_dict() for key, param in self.search_space.items()},
+            "sampler": self.sampler,
+            "seed": self.seed,
+            "pruner": self.pruner,
+            "n_startup_trials": self.n_startup_trials,
+            "n_warmup_steps": self.n_warmup_steps,
+        }
+
+    def suggest(self, trial: Any) -> dict[str, Any]:
+        """:return: one value per dimension, sampled with an Optuna trial (dotted keys)."""
+        return {key: param.suggest(trial) for key, param in self.search_space.items()}
 
 
 @dataclass

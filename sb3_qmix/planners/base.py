@@ -54,21 +54,35 @@ def masked_argmin(costs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
 
 
 class BasePlanner(ABC):
-    """An expert that picks joint actions from observations, shaped like an SB3 policy.
+    """An expert that picks joint actions from the adapter's observation Dict, shaped like an SB3 policy.
 
-    ``predict`` takes the observation Dict of :class:`sb3_qmix.envs.ParallelEnvAdapter`
-    batched over envs (``obs`` (n_envs, n_agents, obs_dim), ``action_mask``
-    (n_envs, n_agents, n_actions)) or one env's Dict without the batch axis. Subclasses
-    implement :meth:`_plan` on the batched arrays; the base class handles batching and
-    checks that every action is available.
+    ``predict`` takes the observation Dict of :class:`sb3_qmix.envs.ParallelEnvAdapter` batched
+    over envs (``obs`` (n_envs, n_agents, obs_dim), ``state`` (n_envs, state_dim),
+    ``action_mask`` (n_envs, n_agents, n_actions)) or one env's Dict without the batch axis. The
+    base class handles batching and the mask; subclasses implement :meth:`_plan` on the batched
+    entry they read (:attr:`reads`: the agents' observations, or the global state for the grid
+    planners, see :class:`~sb3_qmix.planners.grid.GridPlanner`).
 
     :param task: the task adapter, its registered name, or an environment to look it up
         from (see :func:`sb3_qmix.planners.get_task`)
+    :param task_class: the adapter class the planner needs (``None``: any that fits :attr:`reads`)
     """
 
-    def __init__(self, task: TaskLike = "simple_spread") -> None:
+    #: the entry of the observation Dict that :meth:`_plan` reads: ``"obs"`` or ``"state"``
+    reads: str = "obs"
+    #: ``True``: an action the mask forbids is an error (these planners pick available actions by
+    #: construction); ``False``: it is returned as planned, and
+    #: :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` counts it as a failure
+    strict_mask: bool = True
+
+    def __init__(self, task: TaskLike = "simple_spread", task_class: type[TaskAdapter] | None = None) -> None:
         self.task: TaskAdapter = get_task(task)
-        if not self.task.reads_observations:  # it cannot parse observations: fail now, not at the first predict
+        if task_class is not None and not isinstance(self.task, task_class):
+            raise TypeError(
+                f"{type(self).__name__} needs a {task_class.__name__} task, got {type(self.task).__name__} "
+                f"({self.task.name!r}). Fix: use the planner made for that env."
+            )
+        if self.reads == "obs" and not self.task.reads_observations:  # fail now, not at the first predict
             raise TypeError(
                 f"{type(self).__name__} plans from the agents' observations, which the {self.task.name!r} grid task "
                 "does not read. Fix: use that env's grid planner (RwarePlanner, LbfPlanner; expert 'rware' / 'lbf')."
@@ -83,48 +97,65 @@ class BasePlanner(ABC):
     ) -> tuple[np.ndarray, Any]:
         """Choose joint actions.
 
-        :param observation: Dict with ``"obs"`` and optionally ``"action_mask"`` (all actions
-            available when missing) and ``"state"``; batched or a single env
+        :param observation: Dict with ``"obs"`` (or ``"state"``, for a planner that reads the
+            global state) and optionally ``"action_mask"`` (all actions available when missing);
+            batched or a single env
         :param state: planner memory; returned unchanged (planners here are stateless)
         :param episode_start: unused, for SB3 compatibility
         :param deterministic: unused, planners are deterministic
         :return: actions (n_envs, n_agents) int64, or (n_agents,) for an unbatched input,
             and ``state``
         """
-        if "obs" not in observation:
+        data, mask, batched = self._batch(observation)
+        actions = np.asarray(self._plan(data, mask)).astype(np.int64)
+        if self.strict_mask:
+            check_actions(actions, mask)
+        return (actions if batched else actions[0]), state
+
+    def _batch(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, bool]:
+        """:return: the batched entry :attr:`reads`, the batched mask (all ones when missing), whether it was batched."""
+        key = self.reads
+        if key not in observation:
+            what = "the agents' observations 'obs'" if key == "obs" else "the global 'state'"
             raise ValueError(
-                f"planner observation needs an 'obs' entry (got keys {sorted(observation)}); "
-                "pass the Dict observation of ParallelEnvAdapter."
+                f"{type(self).__name__} reads {what} of the adapter's Dict observation (got keys "
+                f"{sorted(observation)}). Fix: pass the whole observation of make_ma_vec_env's env."
             )
-        obs = np.asarray(observation["obs"])
-        batched = obs.ndim == 3
-        if obs.ndim == 2:
-            obs = obs[None]
-        elif obs.ndim != 3:
-            raise ValueError(f"'obs' must have shape (n_envs, n_agents, obs_dim) or (n_agents, obs_dim), got {obs.shape}.")
-        n_envs, n_agents, _ = obs.shape
+        data = np.asarray(observation[key], dtype=np.float32 if key == "state" else None)
+        per_env = 2 if key == "obs" else 1  # dims of one env's entry
+        if data.ndim not in (per_env, per_env + 1):
+            shape = (
+                "(n_envs, n_agents, obs_dim) or (n_agents, obs_dim)" if key == "obs" else "(n_envs, state_dim) or (state_dim,)"
+            )
+            raise ValueError(f"{key!r} must have shape {shape}, got {data.shape}.")
+        batched = data.ndim == per_env + 1
+        data = data if batched else data[None]
         n_actions = self.task.dynamics.n_actions
         mask = observation.get("action_mask")
-        if mask is None:
-            mask = np.ones((n_envs, n_agents, n_actions), dtype=np.int8)
-        else:
+        if mask is not None:
             mask = np.asarray(mask)
-            if not batched:
-                mask = mask[None]
-            if mask.shape != (n_envs, n_agents, n_actions):
-                raise ValueError(
-                    f"action_mask has shape {mask.shape}, expected {(n_envs, n_agents, n_actions)} "
-                    f"for obs of shape {obs.shape}."
-                )
-        actions = self._plan(obs, mask)
-        check_actions(actions, mask)
-        return (actions if batched else actions[0]), state
+            mask = mask if batched else mask[None]
+        elif key == "obs":
+            mask = np.ones((*data.shape[:2], n_actions), dtype=np.int8)
+        elif observation.get("obs") is not None:
+            mask = np.ones((data.shape[0], np.asarray(observation["obs"]).shape[-2], n_actions), dtype=np.int8)
+        else:
+            raise ValueError("the observation needs 'action_mask' or 'obs' to tell the number of agents.")
+        n_agents = data.shape[1] if key == "obs" else mask.shape[1]
+        if mask.shape != (data.shape[0], n_agents, n_actions):
+            raise ValueError(
+                f"action_mask has shape {mask.shape}, expected {(data.shape[0], n_agents, n_actions)} "
+                f"for {key} of shape {data.shape}."
+            )
+        return data, mask, batched
 
     @abstractmethod
     def _plan(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
         """Plan joint actions for a batch.
 
-        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)
+        :param obs: the batched entry :attr:`reads`: per-agent observations (n_envs, n_agents,
+            obs_dim), or global states (n_envs, state_dim)
         :param action_mask: available actions, shape (n_envs, n_agents, n_actions)
-        :return: actions, shape (n_envs, n_agents), int64, available under the mask
+        :return: actions, shape (n_envs, n_agents), int64 (available under the mask when
+            :attr:`strict_mask`)
         """

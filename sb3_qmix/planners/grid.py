@@ -8,14 +8,15 @@ shelves are, so no competent expert can work from the observations alone.
 from __future__ import annotations
 
 import heapq
-from abc import ABC, abstractmethod
-from collections.abc import Callable, Iterable, Mapping
+from abc import abstractmethod
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from sb3_qmix.planners.tasks import TaskAdapter, TaskLike, get_task
+from sb3_qmix.planners.base import BasePlanner
+from sb3_qmix.planners.tasks import TaskAdapter, TaskLike
 
 
 @dataclass(frozen=True)
@@ -65,71 +66,30 @@ class GridTask(TaskAdapter):
         """
 
 
-class GridPlanner(ABC):
+class GridPlanner(BasePlanner):
     """Base of the grid experts: SB3-style ``predict`` over the adapter's Dict observation.
 
-    Subclasses implement :meth:`plan_env` for one env's global state; ``predict`` loops over the
-    batch. An action the env's action mask forbids is returned as planned (not replaced by an
-    available one): :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback` counts such an
-    env as a failure and uses the agents' own actions there, so the action is never taught.
-    Planners keep no memory between calls (each call replans from the state), so any subset of
-    envs can be handed over at any step.
+    Subclasses implement :meth:`plan_env` for one env's global state; ``predict``
+    (:meth:`BasePlanner.predict <sb3_qmix.planners.base.BasePlanner.predict>`, reading ``state``)
+    loops over the batch. An action the env's action mask forbids is returned as planned (not
+    replaced by an available one): :class:`~sb3_qmix.common.callbacks.ExpertExplorationCallback`
+    counts such an env as a failure and uses the agents' own actions there, so the action is never
+    taught. Planners keep no memory between calls (each call replans from the state), so any
+    subset of envs can be handed over at any step.
 
     :param task: the task adapter, its registered name, or an env to look it up from
     :param task_class: the adapter class this planner needs
     """
 
+    reads = "state"
+    strict_mask = False
+
     def __init__(self, task: TaskLike, task_class: type[GridTask]) -> None:
-        self.task = get_task(task)
-        if not isinstance(self.task, task_class):
-            raise TypeError(
-                f"{type(self).__name__} needs a {task_class.__name__} task, got {type(self.task).__name__} "
-                f"({self.task.name!r}). Fix: use the planner made for that env."
-            )
+        super().__init__(task, task_class)
 
-    def predict(
-        self,
-        observation: Mapping[str, np.ndarray],
-        state: Any = None,
-        episode_start: np.ndarray | None = None,
-        deterministic: bool = True,
-    ) -> tuple[np.ndarray, Any]:
-        """Choose joint actions.
-
-        :param observation: the adapter's Dict with ``"state"`` and ``"action_mask"`` (all actions
-            available when missing), batched over envs or for one env
-        :param state: planner memory; returned unchanged (these planners replan every call)
-        :param episode_start: unused, for SB3 compatibility
-        :param deterministic: unused, the planners are deterministic
-        :return: actions ``(n_envs, n_agents)`` int64, or ``(n_agents,)`` for an unbatched input, and ``state``
-        """
-        if "state" not in observation:
-            raise ValueError(
-                f"{type(self).__name__} reads the global 'state' of the adapter's Dict observation "
-                f"(got keys {sorted(observation)}). Fix: pass the whole observation of make_ma_vec_env's env."
-            )
-        states = np.asarray(observation["state"], dtype=np.float32)
-        obs = observation.get("obs")
-        batched = states.ndim == 2
-        if not batched:
-            states = states[None]
-        mask = observation.get("action_mask")
-        n_actions = self.task.dynamics.n_actions
-        if mask is not None:
-            mask = np.asarray(mask)
-            mask = mask if batched else mask[None]
-            n_agents = mask.shape[1]
-        elif obs is not None:
-            n_agents = np.asarray(obs).shape[-2]
-            mask = np.ones((states.shape[0], n_agents, n_actions), dtype=np.int8)
-        else:
-            raise ValueError("the observation needs 'action_mask' or 'obs' to tell the number of agents.")
-        if mask.shape[0] != states.shape[0] or mask.shape[-1] != n_actions:
-            raise ValueError(f"action_mask of shape {mask.shape} does not fit {states.shape[0]} envs of {n_actions} actions.")
-        actions = np.stack([self.plan_env(states[e], mask[e])[0] for e in range(states.shape[0])]).astype(np.int64)
-        # An action the env's mask forbids is returned as planned, not swapped for an available one:
-        # the expert callback then counts that env as a failure and neither executes nor teaches it.
-        return (actions if batched else actions[0]), state
+    def _plan(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
+        """Plan each env from its global state (``obs`` holds the states, ``(n_envs, state_dim)``)."""
+        return np.stack([self.plan_env(obs[e], action_mask[e])[0] for e in range(obs.shape[0])])
 
     @abstractmethod
     def plan_env(self, state: np.ndarray, action_mask: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:

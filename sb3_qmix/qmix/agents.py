@@ -331,8 +331,8 @@ class AttnAgent(AgentNetwork):
         block: EntityAttentionBlock = self.encoder[0]  # type: ignore[assignment]
         B, N, _ = obs.shape
         H, n_aug, n_tokens = block.n_heads, *self.token_membership.shape
-        # Folded afresh at every call (a few small products): a cache keyed on the parameters' version
-        # counters went stale, because SB3's polyak_update writes the target's .data, which bumps none.
+        # Folded at every call (a few small products), never cached: SB3's polyak_update writes the
+        # target network's .data, which no parameter version counter records.
         logit_map, att_map, att_bias = self._folded_weights()
         # Agent-major rows, so each agent's weights apply as one batched matmul.
         aug = th.cat([obs.transpose(0, 1), obs.new_ones(N, B, n_tokens)], dim=2)  # (N, B, n_aug)

@@ -22,8 +22,8 @@ Design choices (see the QMIX docstring for the user-facing summary):
   update already computed; TD(lambda) targets use a loop-free form (:func:`sb3_qmix.qmix.returns.lambda_returns`).
   The ``K`` mixers are one module with stacked weights (:class:`StackedQMixer`): one batched
   product for the four state-reading layers of all members, then one per remaining layer.
-  ``benchmarks/ensemble_cost.py`` measures the throughput against ``K=1`` (about 0.7 with ``K=5``
-  on a 2-core CPU) and the stacked mixers against a Python loop over ``K`` mixers and ``vmap``.
+  ``benchmarks/ensemble_cost.py`` measures the throughput against ``K=1`` and the stacked mixers
+  against a Python loop over ``K`` mixers and ``vmap`` (figures in ``docs/results.md``).
 """
 
 from __future__ import annotations
@@ -226,6 +226,33 @@ class BootstrapEnsemble(nn.Module):
         self.seed = int(th.randint(2**62, ()).item()) if seed is None else int(seed)
         self._generators: dict[th.device, th.Generator] = {}
 
+    @staticmethod
+    def make_optimizer(
+        parameters: list[nn.Parameter],
+        lr: float,
+        optimizer_class: type[th.optim.Optimizer],
+        optimizer_kwargs: dict[str, Any] | None,
+    ) -> th.optim.Optimizer:
+        """The members' optimizer, the same for every ensemble type.
+
+        Adam and AdamW default to their fused implementation (one kernel over the stacked member
+        tensors), or to ``foreach`` where this torch has no fused kernel for the parameters'
+        device; ``optimizer_kwargs`` can set either.
+
+        :param parameters: the trained parameters, member axis first.
+        :param lr: initial learning rate.
+        :param optimizer_class: optimizer class (the policy's).
+        :param optimizer_kwargs: optimizer keyword arguments.
+        :return: the optimizer.
+        """
+        kwargs = dict(optimizer_kwargs or {})
+        if optimizer_class not in (th.optim.Adam, th.optim.AdamW) or "fused" in kwargs or "foreach" in kwargs:
+            return optimizer_class(parameters, lr=lr, **kwargs)  # type: ignore[call-arg]
+        try:
+            return optimizer_class(parameters, lr=lr, fused=True, **kwargs)  # type: ignore[call-arg]
+        except RuntimeError:  # no fused kernel for this device in this torch
+            return optimizer_class(parameters, lr=lr, foreach=True, **kwargs)  # type: ignore[call-arg]
+
     def _generator(self, device: th.device) -> th.Generator:
         if device not in self._generators:
             self._generators[device] = th.Generator(device=device).manual_seed(self.seed)
@@ -310,10 +337,7 @@ class MixerEnsemble(BootstrapEnsemble):
         self.target = StackedQMixer(n_members, n_agents, state_dim, embed_dim, hypernet_dim, generator=cpu)
         self.target.load_state_dict(self.members.state_dict())
         self.target.requires_grad_(False)
-        optimizer_kwargs = dict(optimizer_kwargs or {})
-        if optimizer_class in (th.optim.Adam, th.optim.AdamW):
-            optimizer_kwargs.setdefault("fused", True)  # one kernel for the whole (K, P) tensor: ~40% faster on CPU
-        self.optimizer = optimizer_class(self.members.parameters(), lr=lr, **optimizer_kwargs)  # type: ignore[call-arg]
+        self.optimizer = self.make_optimizer(list(self.members.parameters()), lr, optimizer_class, optimizer_kwargs)
 
     def forward(self, agent_qs: th.Tensor, state: th.Tensor) -> th.Tensor:
         """:return: ``(K, ...)`` team values of the online members for ``(..., n_agents)`` utilities."""
@@ -354,8 +378,7 @@ class MixerEnsemble(BootstrapEnsemble):
         :param max_grad_norm: gradient clipping norm, per member (``None``: no clipping).
         :return: the mean member loss.
         """
-        # (Evaluating online and target members as one 2K-member pass was measured slower: the
-        # backward then also runs over the target half.)
+        # Online and target members run as two passes, so that the backward covers the online half only.
         with th.no_grad():
             targets = td_targets(self.target.forward_members(q_next, states[:, :, 1:]))  # (K, b, T)
         q_tot = self.members.forward_members(q_taken, states[:, :, :-1])  # (K, b, T)

@@ -1,6 +1,6 @@
 """Bootstrapped Q heads: an ensemble that can disagree about the agents' own values.
 
-``QMIX(..., ensemble_size=K, ensemble="heads")`` trains ``K`` linear Q heads on the features of
+``QMIX(..., ensemble_size=K, ensemble_type="heads")`` trains ``K`` linear Q heads on the features of
 the shared agent network (everything before its last layer, :meth:`AgentNetwork.features`),
 each with its own QMIX hypernetwork mixer, target copies and ``Poisson(1)`` bootstrap weights per
 stored episode (Bootstrapped DQN, Osband et al. 2016; as an uncertainty gate for advice: RCMP,
@@ -99,10 +99,7 @@ class HeadEnsemble(BootstrapEnsemble):
         self.target_mixers.load_state_dict(self.mixers.state_dict())
         self.target_heads.requires_grad_(False)
         self.target_mixers.requires_grad_(False)
-        optimizer_kwargs = dict(optimizer_kwargs or {})
-        if optimizer_class in (th.optim.Adam, th.optim.AdamW):
-            optimizer_kwargs.setdefault("foreach", True)
-        self.optimizer = optimizer_class(self.online_parameters(), lr=lr, **optimizer_kwargs)  # type: ignore[call-arg]
+        self.optimizer = self.make_optimizer(self.online_parameters(), lr, optimizer_class, optimizer_kwargs)
 
     def online_parameters(self) -> list[nn.Parameter]:
         """Trained parameters, each with the member axis first."""

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 #: what Ctrl-C prints after "sb3-qmix benchmark: interrupted."
@@ -55,37 +54,29 @@ def run(args: argparse.Namespace) -> int:
     """Run the suite.
 
     :param args: parsed arguments.
-    :return: exit code: 0 all runs finished, 1 some failed, 2 bad input.
+    :return: exit code: 0 all runs finished, 1 some failed or a missing package, 2 bad input.
     """
-    from sb3_qmix.experiments.config import ConfigError
+    from sb3_qmix.commands.errors import run_reporting_errors
+
+    return run_reporting_errors("benchmark", lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from sb3_qmix.experiments.runner import plan_jobs, run_status, run_suite
     from sb3_qmix.experiments.suite import load_suite
 
     if (args.workers is not None and args.workers < 1) or (args.seeds is not None and args.seeds < 1):
-        print("sb3-qmix benchmark: error: --workers and --seeds must be >= 1", file=sys.stderr)
-        return 2
-    try:
-        suite = load_suite(args.suite, seeds=args.seeds)
-    except ConfigError as exc:
-        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
-        return 2
+        raise ValueError("--workers and --seeds must be >= 1")
+    suite = load_suite(args.suite, seeds=args.seeds)
     runs_dir = Path(args.runs_dir) if args.runs_dir else Path("runs") / Path(args.suite).stem
-    from sb3_qmix.experiments.runner import plan_jobs, run_status, run_suite
-
-    try:
-        if args.dry_run:
-            for job in plan_jobs(suite, runs_dir, args.experiments, args.total_timesteps):
-                print(f"{job.experiment} seed {job.seed}: {run_status(job.run_dir)} ({job.run_dir})")
-            return 0
-        outcome = run_suite(
-            suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
-            threads=args.threads, verbose=int(args.verbose), launcher=args.launcher, address=args.address,
-        )  # fmt: skip
-    except (ConfigError, ValueError) as exc:
-        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
-        return 2
-    except ImportError as exc:
-        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
-        return 1
+    if args.dry_run:
+        for job in plan_jobs(suite, runs_dir, args.experiments, args.total_timesteps):
+            print(f"{job.experiment} seed {job.seed}: {run_status(job.run_dir)} ({job.run_dir})")
+        return 0
+    outcome = run_suite(
+        suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
+        threads=args.threads, verbose=int(args.verbose), launcher=args.launcher, address=args.address,
+    )  # fmt: skip
     counts = {status: sum(r.status == status for r in outcome.runs) for status in ("done", "skipped", "failed")}
     print(
         f"\n{len(outcome.runs)} runs in {outcome.wall_time:.0f} s: {counts['done']} trained, "

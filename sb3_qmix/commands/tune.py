@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 #: what Ctrl-C prints after "sb3-qmix tune: interrupted."
@@ -54,23 +53,21 @@ def run(args: argparse.Namespace) -> int:
     :param args: parsed arguments.
     :return: exit code: 0 done, 1 no trial completed or a missing package, 2 bad input.
     """
-    from sb3_qmix.experiments.config import ConfigError, load_config
+    from sb3_qmix.commands.errors import run_reporting_errors
 
-    try:
-        config = load_config(args.config)
-        from sb3_qmix.experiments.tuning import tune
+    return run_reporting_errors("tune", lambda: _run(args))
 
-        out_dir = Path(args.out_dir) if args.out_dir else Path("runs") / "tune" / config.name
-        outcome = tune(
-            config, args.trials, out_dir, storage=args.storage, study_name=args.study_name, launcher=args.launcher,
-            address=args.address, threads=args.threads, verbose=int(args.verbose),
-        )  # fmt: skip
-    except (ConfigError, ValueError) as exc:
-        print(f"sb3-qmix tune: error: {exc}", file=sys.stderr)
-        return 2
-    except ImportError as exc:
-        print(f"sb3-qmix tune: error: {exc}", file=sys.stderr)
-        return 1
+
+def _run(args: argparse.Namespace) -> int:
+    from sb3_qmix.experiments.config import load_config
+    from sb3_qmix.experiments.tuning import tune
+
+    config = load_config(args.config)
+    out_dir = Path(args.out_dir) if args.out_dir else Path("runs") / "tune" / config.name
+    outcome = tune(
+        config, args.trials, out_dir, storage=args.storage, study_name=args.study_name, launcher=args.launcher,
+        address=args.address, threads=args.threads, verbose=int(args.verbose),
+    )  # fmt: skip
     counts = {s: sum(t.state == s for t in outcome.trials) for s in ("complete", "pruned", "failed")}
     print(
         f"\n{len(outcome.trials)} trials run now ({counts['complete']} complete, {counts['pruned']} pruned, "

@@ -288,20 +288,43 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     :return: the config.
     :raises ConfigError: on an unknown key, a value of the wrong type or an unknown choice.
     """
-    from sb3_qmix.qmix import QMIX
-
     data = mapping(data, file, "config")
     _check_top_keys(data, file)
     if "base" in data:
         raise ConfigError(f"{file}: 'base' must be resolved before validation. Fix: use load_config(path).")
     config = ExperimentConfig()
+    _env_block(data, file, config)
+    _policy_block(data, file, config)
+    config.total_timesteps = as_int(data.get("total_timesteps", config.total_timesteps), file, "total_timesteps", 1)
+    config.seed = as_int(data.get("seed", config.seed), file, "seed", 0)
+    if "name" in data:
+        if not isinstance(data["name"], str) or not re.fullmatch(r"[\w.\-]+", data["name"]):
+            raise ConfigError(
+                f"{file}: 'name' must be a non-empty string of letters, digits, '_', '-', '.', got {data['name']!r}."
+            )
+        config.name = data["name"]
+    config.description = str(data.get("description") or "")
+    config.algorithm = _algorithm_block(data, file)
+    if data.get("expert") is not None:
+        config.expert = _expert_settings(mapping(data["expert"], file, "expert"), file)
+        _check_ensemble_for_expert(config.algorithm, file)
+    config.eval = _settings(EvalSettings, data.get("eval"), file, "eval")
+    config.checkpoint = _settings(CheckpointSettings, data.get("checkpoint"), file, "checkpoint")
+    if data.get("tune") is not None:  # each search-space key is checked by validating this config with it in place
+        from sb3_qmix.experiments.search_space import tune_settings
 
-    # env and its kwargs
+        config.tune = tune_settings(data["tune"], {k: v for k, v in data.items() if k != "tune"}, file, config_from_dict)
+    return config
+
+
+def _env_block(data: Mapping[str, Any], file: str, config: ExperimentConfig) -> None:
+    """``env``, ``env_kwargs`` (checked against the env's factory, or VecSimpleSpread's), ``n_envs``, ``vectorized``."""
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
+    from sb3_qmix.envs.suggest import is_known_env_name, known_env_names, unknown_gym_id_message
+
     env = data.get("env", config.env)
     if not isinstance(env, str):
         raise ConfigError(f"{file}: 'env' must be a string, got {env!r}.")
-    from sb3_qmix.envs.suggest import is_known_env_name, known_env_names, unknown_gym_id_message
-
     if ":" not in env and not is_known_env_name(env):  # another mpe2 release's name builds, as in Python
         check_choice(env, known_env_names(), file, "env")
     config.env = env
@@ -311,8 +334,6 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     if vectorized is not None and not isinstance(vectorized, bool):
         raise ConfigError(f"{file}: 'vectorized' must be true, false or null, got {vectorized!r}.")
     config.vectorized = vectorized
-    from sb3_qmix.envs.mpe2_versions import is_simple_spread
-
     uses_vec = vectorized if vectorized is not None else is_simple_spread(env)
     if uses_vec and not is_simple_spread(env):
         raise ConfigError(f"{file}: 'vectorized: true' is only available for env simple_spread_v3 / v4, got {env!r}.")
@@ -340,7 +361,9 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
                 raise unknown_key(file, "env_kwargs", key, list(env_params))
             config.env_kwargs[key] = check_value(value, env_params[key], file, f"env_kwargs.{key}")
 
-    # policy
+
+def _policy_block(data: Mapping[str, Any], file: str, config: ExperimentConfig) -> None:
+    """``policy`` and ``policy_kwargs`` (checked against the policy and its agent network)."""
     policy = data.get("policy", config.policy)
     check_choice(policy, POLICIES, file, "policy")
     config.policy = policy
@@ -358,17 +381,11 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     if isinstance(config.policy_kwargs.get("optimizer_class"), str):
         optimizer_class(config.policy_kwargs["optimizer_class"])
 
-    config.total_timesteps = as_int(data.get("total_timesteps", config.total_timesteps), file, "total_timesteps", 1)
-    config.seed = as_int(data.get("seed", config.seed), file, "seed", 0)
-    if "name" in data:
-        if not isinstance(data["name"], str) or not re.fullmatch(r"[\w.\-]+", data["name"]):
-            raise ConfigError(
-                f"{file}: 'name' must be a non-empty string of letters, digits, '_', '-', '.', got {data['name']!r}."
-            )
-        config.name = data["name"]
-    config.description = str(data.get("description") or "")
 
-    # algorithm: QMIX keyword arguments
+def _algorithm_block(data: Mapping[str, Any], file: str) -> dict[str, Any]:
+    """:return: the ``algorithm`` block, checked against ``QMIX.__init__`` (a learning rate may be a schedule)."""
+    from sb3_qmix.qmix import QMIX
+
     algorithm = mapping(data.get("algorithm"), file, "algorithm")
     qmix_params = signature_params(QMIX.__init__, _ALGORITHM_EXCLUDED)
     hints = {key: f"{key!r} is a top-level key, not an 'algorithm' one." for key in _ALGORITHM_ELSEWHERE}
@@ -394,28 +411,20 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
         tf = algorithm["train_freq"]
         if len(tf) != 2 or not is_int(tf[0]) or tf[1] not in ("step", "episode"):
             raise ConfigError(f"{file}: 'algorithm.train_freq' must be an integer or [n, step|episode], got {tf!r}.")
-    config.algorithm = algorithm
+    return algorithm
 
-    # expert
-    if data.get("expert") is not None:
-        config.expert = _expert_settings(mapping(data["expert"], file, "expert"), file)
-        ensemble = algorithm.get("ensemble_size", qmix_params["ensemble_size"].default)
-        if ensemble < 2:
-            raise ConfigError(
-                f"{file}: an 'expert' needs the model's uncertainty from a mixer ensemble, but algorithm.ensemble_size "
-                f"is {ensemble}. Fix: set 'algorithm: {{ensemble_size: 5}}' (any size >= 2)."
-            )
 
-    # eval and checkpoint
-    config.eval = _settings(EvalSettings, data.get("eval"), file, "eval")
-    config.checkpoint = _settings(CheckpointSettings, data.get("checkpoint"), file, "checkpoint")
+def _check_ensemble_for_expert(algorithm: Mapping[str, Any], file: str) -> None:
+    """An expert is gated on the ensemble's uncertainty: refuse a config without an ensemble."""
+    from sb3_qmix.qmix import QMIX
 
-    # tune: each search-space key is checked by validating this config with the key's values in it
-    if data.get("tune") is not None:
-        from sb3_qmix.experiments.search_space import tune_settings
-
-        config.tune = tune_settings(data["tune"], {k: v for k, v in data.items() if k != "tune"}, file, config_from_dict)
-    return config
+    default = signature_params(QMIX.__init__, _ALGORITHM_EXCLUDED)["ensemble_size"].default
+    ensemble = algorithm.get("ensemble_size", default)
+    if ensemble < 2:
+        raise ConfigError(
+            f"{file}: an 'expert' needs the model's uncertainty from a mixer ensemble, but algorithm.ensemble_size "
+            f"is {ensemble}. Fix: set 'algorithm: {{ensemble_size: 5}}' (any size >= 2)."
+        )
 
 
 def _settings(cls: type, value: Any, file: str, where: str) -> Any:

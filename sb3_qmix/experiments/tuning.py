@@ -286,7 +286,7 @@ def tune(
     """
     from sb3_qmix.experiments.launchers import gpus_of, make_launcher
 
-    optuna = import_optuna()
+    optuna = import_optuna()  # before anything is written: without Optuna, nothing is
     settings = config.tune
     if settings is None:
         raise ConfigError(
@@ -299,8 +299,29 @@ def tune(
     out.mkdir(parents=True, exist_ok=True)
     storage = storage or default_storage(out, launcher)
     study_name = study_name or config.name
-    optuna.logging.set_verbosity(optuna.logging.WARNING)  # the lines below say what happens
     runner = make_launcher(launcher, workers=1, threads=threads, address=address)
+    study = _open_study(config, settings, storage, study_name)
+    result = TuneOutcome()
+    result.requeued = _requeue_interrupted(study)
+    drive = _StudyDriver(study, config, settings, storage, study_name, out, n_trials, verbose)
+    for job, outcome in runner.map(run_trial, drive.jobs(), gpus=lambda job: gpus_of(job.config)):
+        result.trials.append(drive.tell(job, outcome))
+    result.n_finished = drive.finished()
+    if any(t.state == optuna.trial.TrialState.COMPLETE for t in study.get_trials(deepcopy=False)):
+        best = study.best_trial
+        result.best_value, result.best_params = float(best.value), dict(best.params)
+        result.best_config = str(write_best_config(config, best.params, out / BEST_FILE, best.number, best.value))
+    return result
+
+
+def _open_study(config: ExperimentConfig, settings: TuneSettings, storage: str, study_name: str) -> Any:
+    """Create or load the study; refuse one made with another config.
+
+    :return: the ``optuna.Study``, its sampler seeded past the trials it has.
+    :raises ConfigError: when the study in the storage was made with another config.
+    """
+    optuna = import_optuna()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)  # tune's own lines say what happens
     study = optuna.create_study(
         study_name=study_name, storage=open_storage(storage), load_if_exists=True, direction="maximize",
         pruner=make_pruner(settings, config.total_timesteps),
@@ -314,64 +335,97 @@ def tune(
             f"{config.source or config.name}: study {study_name!r} in {storage} was made with another config. Fix: "
             "restore the config, pick another --study-name, or delete the study's storage to start again."
         )
-    result = TuneOutcome()
-    state = optuna.trial.TrialState
-    for stale in study.get_trials(deepcopy=False, states=(state.RUNNING,)):  # stopped with the last tune process
+    return study
+
+
+def _requeue_interrupted(study: Any) -> list[int]:
+    """Mark the trials left running by a stopped ``tune`` process failed and queue their values again.
+
+    :return: their numbers.
+    """
+    state = import_optuna().trial.TrialState
+    requeued = []
+    for stale in study.get_trials(deepcopy=False, states=(state.RUNNING,)):
         study.tell(stale.number, state=state.FAIL)
         study.enqueue_trial(stale.params, user_attrs={"retry_of": stale.number})
-        result.requeued.append(stale.number)
+        requeued.append(stale.number)
         print(f"trial {stale.number}: interrupted, queued again", flush=True)
+    return requeued
 
-    def finished() -> int:
-        return len(study.get_trials(deepcopy=False, states=(state.COMPLETE, state.PRUNED)))
 
-    in_flight = 0
-    failures = 0
+class _StudyDriver:
+    """Asks the study for trials while it needs more, and tells it how each went.
 
-    def jobs() -> Iterator[TrialJob]:
-        nonlocal in_flight, failures
-        while finished() + in_flight < n_trials and failures < MAX_FAILURES:
-            trial = study.ask()
-            params = settings.suggest(trial)
+    The launcher takes the next job only when a slot is free, so :meth:`jobs` decides each
+    trial from the results told so far. ``MAX_FAILURES`` failed trials in a row stop it.
+    """
+
+    def __init__(
+        self,
+        study: Any,
+        config: ExperimentConfig,
+        settings: TuneSettings,
+        storage: str,
+        study_name: str,
+        out: Path,
+        n_trials: int,
+        verbose: int,
+    ) -> None:
+        self.study, self.config, self.settings = study, config, settings
+        self.storage, self.study_name, self.out, self.n_trials, self.verbose = storage, study_name, out, n_trials, verbose
+        self.state = import_optuna().trial.TrialState
+        self.in_flight = 0
+        self.failures = 0
+
+    def finished(self) -> int:
+        """:return: the study's finished trials (complete or pruned)."""
+        return len(self.study.get_trials(deepcopy=False, states=(self.state.COMPLETE, self.state.PRUNED)))
+
+    def jobs(self) -> Iterator[TrialJob]:
+        """:return: one job per new trial, while the study has fewer than ``n_trials`` finished ones."""
+        config = self.config
+        while self.finished() + self.in_flight < self.n_trials and self.failures < MAX_FAILURES:
+            trial = self.study.ask()
+            params = self.settings.suggest(trial)
             try:  # each value was checked on load; a combination of them can still be refused
                 label = f"{config.source} (trial {trial.number})"
                 trial_config = config_from_dict(apply_params(config.to_dict(), params), label)
             except ConfigError as exc:
-                study.tell(trial.number, state=state.FAIL)
-                failures += 1
+                self.study.tell(trial.number, state=self.state.FAIL)
+                self.failures += 1
                 print(f"trial {trial.number}: FAILED: {exc}", flush=True)
                 continue
             trial_config.name = f"{config.name}_trial_{trial.number}"
-            in_flight += 1
+            self.in_flight += 1
             print(f"trial {trial.number}: {_format_params(params)}", flush=True)
             yield TrialJob(
-                storage, study_name, trial._trial_id, trial.number, params, trial_config, settings,
-                str(out / f"trial_{trial.number}"), verbose,
+                self.storage, self.study_name, trial._trial_id, trial.number, params, trial_config, self.settings,
+                str(self.out / f"trial_{trial.number}"), self.verbose,
             )  # fmt: skip
 
-    for job, outcome in runner.map(run_trial, jobs(), gpus=lambda job: gpus_of(job.config)):
-        in_flight -= 1
-        if isinstance(outcome, BaseException):  # the Ray task's worker died for good
+    def tell(self, job: TrialJob, outcome: TrialOutcome | BaseException) -> TrialOutcome:
+        """Report a finished trial to the study and print it.
+
+        :param job: the trial.
+        :param outcome: its outcome, or the exception of a Ray task whose worker died for good.
+        :return: the outcome.
+        """
+        self.in_flight -= 1
+        if isinstance(outcome, BaseException):
             outcome = TrialOutcome(job.number, "failed", error=f"{type(outcome).__name__}: {outcome}")
-        result.trials.append(outcome)
         if outcome.state == "complete":
-            study.tell(job.number, outcome.value)
-            failures = 0
+            self.study.tell(job.number, outcome.value)
+            self.failures = 0
             print(f"trial {job.number}: return {outcome.value:.2f}", flush=True)
         elif outcome.state == "pruned":
-            study.tell(job.number, state=state.PRUNED)
-            failures = 0
+            self.study.tell(job.number, state=self.state.PRUNED)
+            self.failures = 0
             print(f"trial {job.number}: pruned at step {outcome.step} (return {outcome.value:.2f})", flush=True)
         else:
-            study.tell(job.number, state=state.FAIL)
-            failures += 1
+            self.study.tell(job.number, state=self.state.FAIL)
+            self.failures += 1
             print(f"trial {job.number}: FAILED: {outcome.error} (see {job.trial_dir}/error.txt)", flush=True)
-    result.n_finished = finished()
-    if any(t.state == state.COMPLETE for t in study.get_trials(deepcopy=False)):
-        best = study.best_trial
-        result.best_value, result.best_params = float(best.value), dict(best.params)
-        result.best_config = str(write_best_config(config, best.params, out / BEST_FILE, best.number, best.value))
-    return result
+        return outcome
 
 
 def write_best_config(

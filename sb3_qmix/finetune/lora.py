@@ -87,9 +87,7 @@ def record_prompt(prompt: PlanningPrompt | AllocationPrompt, record: dict[str, A
     :raises ValueError: if the record was written with another prompt format
     """
     n_agents = int(record["n_agents"])
-    instructions = prompt.instructions(
-        n_agents, int(record.get("n_landmarks", n_agents)), int(record.get("n_actions", 5))
-    )
+    instructions = prompt.instructions(n_agents, int(record.get("n_landmarks", n_agents)), int(record.get("n_actions", 5)))
     if not record["prompt"].startswith(instructions):
         raise ValueError(
             "A record's prompt does not start with this PlanningPrompt's instructions, so it was written with a "
@@ -314,31 +312,10 @@ def finetune_planner(
     peft = _require("peft")
     import torch
 
-    records = read_dataset(dataset)
-    if not records:
-        raise ValueError("the dataset is empty; collect records with collect_expert_dataset first.")
-    if not 0.0 <= eval_fraction < 1.0:
-        raise ValueError(f"eval_fraction must be in [0, 1), got {eval_fraction}")
-    order = np.random.default_rng(seed).permutation(len(records))
-    if eval_dataset is not None:
-        eval_records, train_records = read_dataset(eval_dataset), [records[i] for i in order]
-    else:
-        n_eval = int(round(eval_fraction * len(records)))
-        n_eval = min(max(n_eval, 1 if eval_fraction > 0 and len(records) > 1 else 0), len(records) - 1)
-        eval_records = [records[i] for i in order[:n_eval]]
-        train_records = [records[i] for i in order[n_eval:]]
+    train_records, eval_records = _split_records(dataset, eval_dataset, eval_fraction, seed)
     if loss_on not in ("actions", "vocab"):
         raise ValueError(f"loss_on must be 'actions' or 'vocab', got {loss_on!r}")
-    modes = {record_mode(r) for r in [*train_records, *eval_records]}
-    if mode is None:
-        mode = modes.pop() if len(modes) == 1 else "actions"
-    if mode not in MODES:
-        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-    if modes - {mode}:
-        raise ValueError(
-            f"the dataset holds records of mode {sorted(modes)}, but the fine-tune is for mode={mode!r}. Fix: collect "
-            f"the dataset with mode={mode!r} (sb3-qmix collect --mode {mode})."
-        )
+    mode = _records_mode(mode, [*train_records, *eval_records])
     prompt = prompt if prompt is not None else default_prompt(mode)
 
     torch.manual_seed(seed)
@@ -349,21 +326,7 @@ def finetune_planner(
     accuracy_before = _accuracy(planner, eval_records, batch_size)
     train_set, eval_set = _Examples(planner, train_records), _Examples(planner, eval_records)
 
-    if target_modules is None:
-        present = {name.rsplit(".", 1)[-1] for name, _ in planner.model.named_modules()}
-        target_modules = [m for m in DEFAULT_TARGET_MODULES if m in present] or "all-linear"
-    layers: dict[str, Any] = {}
-    if lora_layers is not None:
-        config = planner.model.config
-        config = config.get_text_config() if hasattr(config, "get_text_config") else config
-        n_layers = int(config.num_hidden_layers)
-        if not 1 <= lora_layers <= n_layers:
-            raise ValueError(f"lora_layers must be in 1..{n_layers} (the model's layers), got {lora_layers}")
-        layers["layers_to_transform"] = list(range(n_layers - lora_layers, n_layers))
-    lora = peft.LoraConfig(
-        r=lora_r, lora_alpha=lora_alpha, lora_dropout=lora_dropout, target_modules=target_modules, task_type="CAUSAL_LM",
-        **layers,
-    )
+    lora = _lora_config(peft, planner.model, lora_r, lora_alpha, lora_dropout, target_modules, lora_layers)
     model = peft.get_peft_model(planner.model, lora)  # injects LoRA layers into planner.model in place
 
     class AnswerTrainer(transformers.Trainer):  # type: ignore[name-defined]
@@ -417,6 +380,78 @@ def finetune_planner(
         eval_accuracy_before=accuracy_before,
         eval_accuracy=accuracy,
     )
+    _write_planner_config(output_dir, planner, base_model, result)
+    return result
+
+
+def _split_records(
+    dataset: str | os.PathLike | list[dict[str, Any]],
+    eval_dataset: str | os.PathLike | list[dict[str, Any]] | None,
+    eval_fraction: float,
+    seed: int,
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """:return: the training records (shuffled with ``seed``) and the held-out ones (``eval_dataset``, else a fraction)."""
+    records = read_dataset(dataset)
+    if not records:
+        raise ValueError("the dataset is empty; collect records with collect_expert_dataset first.")
+    if not 0.0 <= eval_fraction < 1.0:
+        raise ValueError(f"eval_fraction must be in [0, 1), got {eval_fraction}")
+    order = np.random.default_rng(seed).permutation(len(records))
+    if eval_dataset is not None:
+        return [records[i] for i in order], read_dataset(eval_dataset)
+    n_eval = int(round(eval_fraction * len(records)))
+    n_eval = min(max(n_eval, 1 if eval_fraction > 0 and len(records) > 1 else 0), len(records) - 1)
+    return [records[i] for i in order[n_eval:]], [records[i] for i in order[:n_eval]]
+
+
+def _records_mode(mode: str | None, records: list[dict[str, Any]]) -> str:
+    """:return: the fine-tune's mode: ``mode``, else the records' own; every record must have it."""
+    modes = {record_mode(r) for r in records}
+    if mode is None:
+        mode = modes.pop() if len(modes) == 1 else "actions"
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if modes - {mode}:
+        raise ValueError(
+            f"the dataset holds records of mode {sorted(modes)}, but the fine-tune is for mode={mode!r}. Fix: collect "
+            f"the dataset with mode={mode!r} (sb3-qmix collect --mode {mode})."
+        )
+    return mode
+
+
+def _lora_config(
+    peft: Any,
+    model: Any,
+    lora_r: int,
+    lora_alpha: int,
+    lora_dropout: float,
+    target_modules: list[str] | str | None,
+    lora_layers: int | None,
+) -> Any:
+    """:return: the ``peft.LoraConfig``: the default projections present in ``model``, the last ``lora_layers`` layers."""
+    if target_modules is None:
+        present = {name.rsplit(".", 1)[-1] for name, _ in model.named_modules()}
+        target_modules = [m for m in DEFAULT_TARGET_MODULES if m in present] or "all-linear"
+    layers: dict[str, Any] = {}
+    if lora_layers is not None:
+        config = model.config
+        config = config.get_text_config() if hasattr(config, "get_text_config") else config
+        n_layers = int(config.num_hidden_layers)
+        if not 1 <= lora_layers <= n_layers:
+            raise ValueError(f"lora_layers must be in 1..{n_layers} (the model's layers), got {lora_layers}")
+        layers["layers_to_transform"] = list(range(n_layers - lora_layers, n_layers))
+    return peft.LoraConfig(
+        r=lora_r,
+        lora_alpha=lora_alpha,
+        lora_dropout=lora_dropout,
+        target_modules=target_modules,
+        task_type="CAUSAL_LM",
+        **layers,
+    )
+
+
+def _write_planner_config(output_dir: Path, planner: LLMPlanner, base_model: Any, result: FinetuneResult) -> None:
+    """Write ``sb3_qmix_planner.json`` beside the adapter: base model, mode, prompt and its version, the result."""
     if base_model is None:
         base_name = DEFAULT_MODEL
     else:
@@ -435,4 +470,3 @@ def finetune_planner(
             indent=2,
         )
     )
-    return result

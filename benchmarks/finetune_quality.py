@@ -366,25 +366,42 @@ def allocation_main(args: argparse.Namespace) -> None:
     save()
 
 
-def main() -> None:
+def parse_args() -> argparse.Namespace:
+    """:return: the command line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--mode", default="actions", choices=["actions", "allocate"],
-                        help="actions: imitate A*'s moves; allocate: learn the optimal allocation, A* executes it")
+    parser.add_argument(
+        "--mode",
+        default="actions",
+        choices=["actions", "allocate"],
+        help="actions: imitate A*'s moves; allocate: learn the optimal allocation, A* executes it",
+    )
     parser.add_argument("--sweep", default="250,500,1000,2000",
                         help="allocation mode: training sample counts, each fine-tuned from the base model")  # fmt: skip
-    parser.add_argument("--conflict-share", type=float, default=None,
-                        help="allocate mode: share of conflict states (two agents' nearest landmarks coincide) in "
-                        "each training set, drawn from the collected pool; default: as collected (about 25%%)")
-    parser.add_argument("--reuse-adapters", action="store_true",
-                        help="allocate mode: evaluate the OUTPUT_DIR/lora-N adapters an earlier run left instead of "
-                        "training them again (with --episodes 0: agreement only)")
-    parser.add_argument("--pool", type=int, default=None,
-                        help="allocate mode: training records collected (default: the largest --sweep count); "
-                        "--conflict-share draws its sets from them")
+    parser.add_argument(
+        "--conflict-share",
+        type=float,
+        default=None,
+        help="allocate mode: share of conflict states (two agents' nearest landmarks coincide) in "
+        "each training set, drawn from the collected pool; default: as collected (about 25%%)",
+    )
+    parser.add_argument(
+        "--reuse-adapters",
+        action="store_true",
+        help="allocate mode: evaluate the OUTPUT_DIR/lora-N adapters an earlier run left instead of "
+        "training them again (with --episodes 0: agreement only)",
+    )
+    parser.add_argument(
+        "--pool",
+        type=int,
+        default=None,
+        help="allocate mode: training records collected (default: the largest --sweep count); "
+        "--conflict-share draws its sets from them",
+    )
     parser.add_argument("--n-samples", type=int, default=1800, help="A* training records (the target allows 2000)")
     parser.add_argument("--n-heldout", type=int, default=300, help="held-out A* records, from other seeds")
-    parser.add_argument("--episodes", type=int, default=20,
-                        help="env episodes per policy for the team return (allocate mode: 0 skips it)")
+    parser.add_argument(
+        "--episodes", type=int, default=20, help="env episodes per policy for the team return (allocate mode: 0 skips it)"
+    )
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--scale", type=float, default=100.0,
                         help="prompt resolution of the fine-tuned planner (the shipped default prompt uses 10)")  # fmt: skip
@@ -411,20 +428,56 @@ def main() -> None:
     parser.add_argument("--results", default=None, help="also write the JSON summary here")
     parser.add_argument("--skip-base", action="store_true", help="do not evaluate the base model")
     parser.add_argument("--references-only", action="store_true", help="only the non-LLM agreement references")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def main() -> None:
+    args = parse_args()
     if args.mode == "allocate":
         allocation_main(args)
-        return
+    else:
+        actions_main(args)
 
-    import transformers
 
-    from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
-    from sb3_qmix.planners import AStarPlanner, HungarianPlanner, LLMPlanner, PlanningPrompt
+def act(planner: Any) -> Any:
+    """:return: ``obs -> actions`` of a planner (what :func:`agreement` calls)."""
+    return lambda obs: planner.predict(obs)[0]
+
+
+def actions_main(args: argparse.Namespace) -> None:
+    """Action mode: collect A* records, measure the references and the base model, fine-tune, measure again."""
+    from sb3_qmix.planners import AStarPlanner, HungarianPlanner, PlanningPrompt
 
     out, summary = start_run(args)
-    env_kwargs = {"N": args.n_agents}
     prompt = PlanningPrompt(scale=args.scale)
+    train, heldout = collect_records(args, out, prompt, summary)
+    summary["agreement"] = reference_agreement(args, train, heldout)
+    for name, value in summary["agreement"].items():
+        print(f"  agreement {name}: {value['agreement']:.3f}", flush=True)
+    if args.references_only:
+        print(json.dumps(summary["agreement"], indent=1))
+        return
+    policies: dict[str, Any] = {"random": None, "A*": AStarPlanner(), "Hungarian, velocity lead": HungarianPlanner()}
+    if not args.skip_base:
+        policies["base Gemma 3 270M"] = measure_base(args, prompt, heldout, summary)
+    result, tuned = finetune_and_measure(args, out, prompt, train, heldout, summary)
+    policies["fine-tuned Gemma 3 270M"] = tuned
+    summary["team_return"] = {}
+    for name, planner in policies.items():
+        summary["team_return"][name] = team_returns(planner, args.episodes, args.n_agents, args.episode_seed, args.seed)
+        value = summary["team_return"][name]
+        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
+    summary["load_after"] = load_avg()
+    write_summary(args, out, summary, result, len(train), len(heldout))
 
+
+def collect_records(
+    args: argparse.Namespace, out: Path, prompt: Any, summary: dict[str, Any]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """:return: the A* training and held-out records (written to OUT/train.jsonl and heldout.jsonl)."""
+    from sb3_qmix.finetune import collect_expert_dataset, read_dataset
+
+    env_kwargs = {"N": args.n_agents}
     start = time.perf_counter()
     train_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_samples, path=out / "train.jsonl",
                                         seed=args.seed, prompt=prompt, explore=args.explore, env_kwargs=env_kwargs,
@@ -437,9 +490,12 @@ def main() -> None:
     labels = np.array([r["actions"] for r in train]).ravel()
     summary["train_label_distribution"] = (np.bincount(labels, minlength=5) / labels.size).round(3).tolist()
     print(f"collected {len(train)} + {len(heldout)} records in {summary['collect_seconds']} s", flush=True)
+    return train, heldout
 
-    def act(planner: Any) -> Any:
-        return lambda obs: planner.predict(obs)[0]
+
+def reference_agreement(args: argparse.Namespace, train: list[dict[str, Any]], heldout: list[dict[str, Any]]) -> dict:
+    """:return: the per-agent agreement with A* of the non-LLM references on the held-out records."""
+    from sb3_qmix.planners import HungarianPlanner
 
     rng = np.random.default_rng(args.seed)
     references = {
@@ -449,26 +505,40 @@ def main() -> None:
         "A* on the state rounded to 1/10 (shipped prompt)": act(rounded_astar(10.0)),
         f"A* on the state rounded to 1/{args.scale:g} (fine-tuning prompt)": act(rounded_astar(args.scale)),
     }
-    summary["agreement"] = {name: agreement(fn, heldout) for name, fn in references.items()}
-    summary["agreement"][f"MLP on the prompt's numbers (1/{args.scale:g}), {len(train)} records"] = mlp_reference(
+    measured = {name: agreement(fn, heldout) for name, fn in references.items()}
+    measured[f"MLP on the prompt's numbers (1/{args.scale:g}), {len(train)} records"] = mlp_reference(
         train, heldout, args.scale, args.seed
     )
-    for name, value in summary["agreement"].items():
-        print(f"  agreement {name}: {value['agreement']:.3f}", flush=True)
+    return measured
 
-    if args.references_only:
-        print(json.dumps(summary["agreement"], indent=1))
-        return
-    policies: dict[str, Any] = {"random": None, "A*": AStarPlanner(), "Hungarian, velocity lead": HungarianPlanner()}
-    if not args.skip_base:
-        base = LLMPlanner(seed=args.seed, progress=False)  # the shipped default: Gemma 3 270M, scale-10 prompt
-        summary["agreement"]["base Gemma 3 270M (shipped prompt)"] = agreement(act(base), heldout)
-        if args.scale != base.prompt.scale:
-            base_scaled = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)
-            summary["agreement"][f"base Gemma 3 270M (prompt 1/{args.scale:g})"] = agreement(act(base_scaled), heldout)
-        policies["base Gemma 3 270M"] = base
-        for name in [k for k in summary["agreement"] if k.startswith("base")]:
-            print(f"  agreement {name}: {summary['agreement'][name]['agreement']:.3f}", flush=True)
+
+def measure_base(args: argparse.Namespace, prompt: Any, heldout: list[dict[str, Any]], summary: dict[str, Any]) -> Any:
+    """Measure the base model's agreement (shipped prompt, and the fine-tuning prompt); :return: the base planner."""
+    from sb3_qmix.planners import LLMPlanner
+
+    base = LLMPlanner(seed=args.seed, progress=False)  # the shipped default: Gemma 3 270M, scale-10 prompt
+    summary["agreement"]["base Gemma 3 270M (shipped prompt)"] = agreement(act(base), heldout)
+    if args.scale != base.prompt.scale:
+        base_scaled = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)
+        summary["agreement"][f"base Gemma 3 270M (prompt 1/{args.scale:g})"] = agreement(act(base_scaled), heldout)
+    for name in [k for k in summary["agreement"] if k.startswith("base")]:
+        print(f"  agreement {name}: {summary['agreement'][name]['agreement']:.3f}", flush=True)
+    return base
+
+
+def finetune_and_measure(
+    args: argparse.Namespace,
+    out: Path,
+    prompt: Any,
+    train: list[dict[str, Any]],
+    heldout: list[dict[str, Any]],
+    summary: dict[str, Any],
+) -> tuple[Any, Any]:
+    """Fine-tune within ``--max-minutes`` and measure the tuned planner's agreement; :return: the result and planner."""
+    import transformers
+
+    from sb3_qmix.finetune import finetune_planner
+    from sb3_qmix.planners import LLMPlanner
 
     class WallClockLimit(transformers.TrainerCallback):  # type: ignore[misc]
         """Stop training once ``--max-minutes`` have passed (the target: at most 30 minutes)."""
@@ -503,15 +573,13 @@ def main() -> None:
     tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
     summary["agreement"]["fine-tuned Gemma 3 270M"] = agreement(act(tuned), heldout)
     print(f"  agreement fine-tuned: {summary['agreement']['fine-tuned Gemma 3 270M']['agreement']:.3f}", flush=True)
-    policies["fine-tuned Gemma 3 270M"] = tuned
+    return result, tuned
 
-    summary["team_return"] = {}
-    for name, planner in policies.items():
-        summary["team_return"][name] = team_returns(planner, args.episodes, args.n_agents, args.episode_seed, args.seed)
-        value = summary["team_return"][name]
-        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
-    summary["load_after"] = load_avg()
 
+def write_summary(
+    args: argparse.Namespace, out: Path, summary: dict[str, Any], result: Any, n_train: int, n_heldout: int
+) -> None:
+    """Write OUT/summary.json (and ``--results``) and the Markdown tables OUT/summary.md, and print them."""
     (out / "summary.json").write_text(json.dumps(summary, indent=2))
     if args.results:
         Path(args.results).parent.mkdir(parents=True, exist_ok=True)
@@ -519,10 +587,10 @@ def main() -> None:
     lines = [
         f"`{summary['command']}`", "", f"{summary['machine']}; load average before {summary['load_before']}, "
         f"after {summary['load_after']}", "",
-        f"- collection of {len(train)} + {len(heldout)} A* records: {summary['collect_seconds']} s",
+        f"- collection of {n_train} + {n_heldout} A* records: {summary['collect_seconds']} s",
         f"- fine-tune: {result.steps} steps on {result.n_train} records, {summary['finetune_seconds']} s wall "
         f"({summary['finetune_cpu_seconds']} s CPU), train loss {result.train_loss:.3f}", "",
-        f"| policy | per-agent agreement with A* ({len(heldout)} held-out states) |", "|---|---|",
+        f"| policy | per-agent agreement with A* ({n_heldout} held-out states) |", "|---|---|",
     ]  # fmt: skip
     lines += [f"| {name} | {v['agreement']:.1%} |" for name, v in summary["agreement"].items()]
     lines += ["", f"| policy | team return ({args.episodes} episodes, mean ± std) |", "|---|---|"]

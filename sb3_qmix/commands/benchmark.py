@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
+
+#: what Ctrl-C prints after "sb3-qmix benchmark: interrupted."
+INTERRUPTED = (
+    "Run the same command again to resume: finished runs are kept, unfinished ones restart from their last checkpoint."
+)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -22,7 +26,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )
     parser.add_argument("suite", metavar="SUITE.yaml", help="suite file (see examples/configs/paper_suite.yaml)")
     parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the suite's 'seeds')")
-    parser.add_argument("--workers", type=int, default=1, help="runs in parallel, one process each (1: in this process)")
+    parser.add_argument(
+        "--workers", type=int, default=None,
+        help="runs at once: local processes (default 1: in this process), or with --launcher ray the most Ray "
+        "tasks in flight (default: the cluster's CPUs)",
+    )  # fmt: skip
     parser.add_argument("--runs-dir", default=None, help="where runs go (default: runs/<suite name>)")
     parser.add_argument("--experiments", nargs="+", default=None, metavar="NAME", help="only these experiments")
     parser.add_argument("--total-timesteps", type=int, default=None, help="replace every config's budget")
@@ -38,7 +46,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     )  # fmt: skip
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their status, train nothing")
     parser.add_argument("-v", "--verbose", action="store_true", help="print each evaluation and checkpoint")
-    parser.set_defaults(func=run)
+    parser.set_defaults(func=run, on_interrupt=INTERRUPTED)
     return parser
 
 
@@ -46,37 +54,29 @@ def run(args: argparse.Namespace) -> int:
     """Run the suite.
 
     :param args: parsed arguments.
-    :return: exit code: 0 all runs finished, 1 some failed, 2 bad input.
+    :return: exit code: 0 all runs finished, 1 some failed or a missing package, 2 bad input.
     """
-    from sb3_qmix.experiments.config import ConfigError
+    from sb3_qmix.commands.errors import run_reporting_errors
+
+    return run_reporting_errors("benchmark", lambda: _run(args))
+
+
+def _run(args: argparse.Namespace) -> int:
+    from sb3_qmix.experiments.runner import plan_jobs, run_status, run_suite
     from sb3_qmix.experiments.suite import load_suite
 
-    if args.workers < 1 or (args.seeds is not None and args.seeds < 1):
-        print("sb3-qmix benchmark: error: --workers and --seeds must be >= 1", file=sys.stderr)
-        return 2
-    try:
-        suite = load_suite(args.suite, seeds=args.seeds)
-    except ConfigError as exc:
-        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
-        return 2
+    if (args.workers is not None and args.workers < 1) or (args.seeds is not None and args.seeds < 1):
+        raise ValueError("--workers and --seeds must be >= 1")
+    suite = load_suite(args.suite, seeds=args.seeds)
     runs_dir = Path(args.runs_dir) if args.runs_dir else Path("runs") / Path(args.suite).stem
-    from sb3_qmix.experiments.runner import plan_jobs, run_status, run_suite
-
-    try:
-        if args.dry_run:
-            for job in plan_jobs(suite, runs_dir, args.experiments, args.total_timesteps):
-                print(f"{job.experiment} seed {job.seed}: {run_status(job.run_dir)} ({job.run_dir})")
-            return 0
-        outcome = run_suite(
-            suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
-            threads=args.threads, verbose=int(args.verbose), launcher=args.launcher, address=args.address,
-        )  # fmt: skip
-    except (ConfigError, ValueError) as exc:
-        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
-        return 2
-    except ImportError as exc:
-        print(f"sb3-qmix benchmark: error: {exc}", file=sys.stderr)
-        return 1
+    if args.dry_run:
+        for job in plan_jobs(suite, runs_dir, args.experiments, args.total_timesteps):
+            print(f"{job.experiment} seed {job.seed}: {run_status(job.run_dir)} ({job.run_dir})")
+        return 0
+    outcome = run_suite(
+        suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
+        threads=args.threads, verbose=int(args.verbose), launcher=args.launcher, address=args.address,
+    )  # fmt: skip
     counts = {status: sum(r.status == status for r in outcome.runs) for status in ("done", "skipped", "failed")}
     print(
         f"\n{len(outcome.runs)} runs in {outcome.wall_time:.0f} s: {counts['done']} trained, "

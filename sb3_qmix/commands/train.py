@@ -21,13 +21,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "train",
         help="train QMIX (default: AttnPolicy on simple_spread N=3) and save it",
         description="Train QMIX, print progress and the final evaluation (team return over --eval-episodes "
-        "episodes of the real mpe2 env, beside a random and a scripted Hungarian policy), save the model. "
+        "episodes of the env itself: mpe2's, not the batched VecSimpleSpread port, or the gymnasium env of a "
+        "module:gym_id; beside a random policy and, on simple_spread, the scripted Hungarian one), save the model. "
         "Without CONFIG the built-in config is used (AttnPolicy, simple_spread N=3, 200k steps); a CONFIG.yaml "
         "(see examples/configs/) replaces it, and the flags below override either. The evaluation curve goes "
         "to LOG_DIR/eval.csv.",
     )
     parser.add_argument("config", nargs="?", default=None, metavar="CONFIG.yaml", help="experiment config (YAML)")
-    parser.add_argument("--env", default=None, help="mpe2 name, built-in name or package.module:factory")
+    parser.add_argument(
+        "--env", default=None,
+        help="mpe2 name, built-in name, package.module:factory, or module:gym_id for a gymnasium multi-agent env "
+        "(e.g. lbforaging:Foraging-8x8-2p-2f-coop-v3, rware:rware-tiny-2ag-v2)",
+    )  # fmt: skip
     parser.add_argument("--n-agents", type=int, default=None, help="N for simple_spread (default 3)")
     parser.add_argument("--policy", default=None, choices=POLICIES, help="agent network (built-in config: AttnPolicy)")
     parser.add_argument("--total-timesteps", type=int, default=None, help="env steps (built-in config: 200000)")
@@ -112,11 +117,36 @@ def _quiet_logger(model: Any, tensorboard_log: str | None, progress: bool, total
     return max(episodes // 10, 1)
 
 
+def _learn(model: Any, total_timesteps: int, callbacks: list[Any], progress: bool, log_interval: int) -> bool:
+    """Train, stopping cleanly on Ctrl-C (the progress bar is closed, the caller saves the model).
+
+    :param model: the model.
+    :param total_timesteps: env steps.
+    :param callbacks: the run's callbacks.
+    :param progress: show a progress bar (SB3's ``ProgressBarCallback``).
+    :param log_interval: episodes between ``rollout/`` logs.
+    :return: ``False`` when Ctrl-C stopped the training.
+    """
+    from stable_baselines3.common.callbacks import CallbackList, ProgressBarCallback
+
+    bar = ProgressBarCallback() if progress else None
+    try:
+        model.learn(total_timesteps, callback=CallbackList([*callbacks, *([bar] if bar else [])]), log_interval=log_interval)
+    except KeyboardInterrupt:
+        if bar is not None and hasattr(bar, "pbar"):
+            bar.pbar.close()  # an open bar fails at interpreter exit
+        return False
+    return True
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the training job.
 
+    Ctrl-C stops the training, saves the model to ``LOG_DIR/model.zip`` and says so (as
+    rl-baselines3-zoo does); the final evaluation is skipped.
+
     :param args: parsed arguments.
-    :return: exit code (2: bad config).
+    :return: exit code (2: bad config, 130: interrupted, the model saved).
     """
     from sb3_qmix.experiments.config import ConfigError
 
@@ -127,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     import torch as th
-    from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+    from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_qmix.envs.mpe2_versions import is_simple_spread
     from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
@@ -168,7 +198,14 @@ def run(args: argparse.Namespace) -> int:
     )
     interval = _quiet_logger(model, tensorboard_log, args.progress, config.total_timesteps)
     start = time.perf_counter()
-    model.learn(config.total_timesteps, callback=CallbackList(callbacks), progress_bar=args.progress, log_interval=interval)
+    if not _learn(model, config.total_timesteps, callbacks, args.progress, interval):
+        model.save(path)
+        print(
+            f"\nInterrupted at step {model.num_timesteps} of {config.total_timesteps}: model saved to {path} "
+            f"(evaluate it: sb3-qmix eval {path}).",
+            flush=True,
+        )
+        return 130
     seconds = time.perf_counter() - start
     curve_seconds = seconds - curve.train_time if curve is not None else 0.0
     seconds -= curve_seconds  # training throughput, without the evaluation curve's episodes

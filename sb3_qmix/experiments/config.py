@@ -72,7 +72,7 @@ from sb3_qmix.experiments.validation import (
 )
 from sb3_qmix.experiments.yaml_io import parse_value, read_yaml, write_yaml
 
-__all__ = [  # what this module offered before the split stays importable from it (and Suite, load_suite below)
+__all__ = [  # what this module offered before the split stays importable from it (Suite, load_suite: see __getattr__)
     "DEFAULT_CONFIG", "PLANNERS", "POLICIES", "TOP_LEVEL_KEYS", "CheckpointSettings", "ConfigError", "EvalSettings",
     "ExperimentConfig", "ExpertSettings", "config_from_dict", "load_config", "merge",
     "parse_value", "read_yaml", "save_config", "write_yaml",
@@ -114,22 +114,26 @@ _PLANNER_EXCLUDED = {"self"}
 # ---------------------------------------------------------------------------------------------
 
 
-def _env_names() -> list[str]:
-    from sb3_qmix.envs.make import BUILTIN_ENVS
-    from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, mpe2_names
-
-    return sorted(BUILTIN_ENVS) + sorted({*mpe2_names(), *SIMPLE_SPREAD_NAMES})  # both mpe2 lines' simple_spread
-
-
 def _env_params(env: str) -> dict[str, inspect.Parameter] | None:
     """Keyword arguments the env factory takes (``None``: unknown, e.g. a ``**kwargs`` factory)."""
+    import warnings
+
     from sb3_qmix.envs.make import env_factory
 
-    factory = env_factory(env)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # an mpe2 name of another release: building the env warns
+        factory = env_factory(env)
     params = signature_params(factory, {"self"})
     if params or not any(p.kind == inspect.Parameter.VAR_KEYWORD for p in inspect.signature(factory).parameters.values()):
         return params
-    raw = getattr(importlib.import_module(factory.__module__), "raw_env", None)  # mpe2: parallel_env(**kwargs) -> raw_env
+    # mpe2: parallel_env(**kwargs) is PettingZoo's wrapper (in pettingzoo.utils.conversions) around raw_env
+    from sb3_qmix.envs.mpe2_versions import resolve_mpe2_name
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        installed = resolve_mpe2_name(env) if ":" not in env else None
+    module = importlib.import_module(f"mpe2.{installed}" if installed else factory.__module__)
+    raw = getattr(module, "raw_env", None)
     return signature_params(raw, {"self"}) if raw is not None else None
 
 
@@ -284,20 +288,45 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     :return: the config.
     :raises ConfigError: on an unknown key, a value of the wrong type or an unknown choice.
     """
-    from sb3_qmix.qmix import QMIX
-
     data = mapping(data, file, "config")
     _check_top_keys(data, file)
     if "base" in data:
         raise ConfigError(f"{file}: 'base' must be resolved before validation. Fix: use load_config(path).")
     config = ExperimentConfig()
+    _env_block(data, file, config)
+    _policy_block(data, file, config)
+    config.total_timesteps = as_int(data.get("total_timesteps", config.total_timesteps), file, "total_timesteps", 1)
+    config.seed = as_int(data.get("seed", config.seed), file, "seed", 0)
+    if "name" in data:
+        if not isinstance(data["name"], str) or not re.fullmatch(r"[\w.\-]+", data["name"]):
+            raise ConfigError(
+                f"{file}: 'name' must be a non-empty string of letters, digits, '_', '-', '.', got {data['name']!r}."
+            )
+        config.name = data["name"]
+    config.description = str(data.get("description") or "")
+    config.algorithm = _algorithm_block(data, file)
+    if data.get("expert") is not None:
+        config.expert = _expert_settings(mapping(data["expert"], file, "expert"), file)
+        _check_ensemble_for_expert(config.algorithm, file)
+    config.eval = _settings(EvalSettings, data.get("eval"), file, "eval")
+    config.checkpoint = _settings(CheckpointSettings, data.get("checkpoint"), file, "checkpoint")
+    if data.get("tune") is not None:  # each search-space key is checked by validating this config with it in place
+        from sb3_qmix.experiments.search_space import tune_settings
 
-    # env and its kwargs
+        config.tune = tune_settings(data["tune"], {k: v for k, v in data.items() if k != "tune"}, file, config_from_dict)
+    return config
+
+
+def _env_block(data: Mapping[str, Any], file: str, config: ExperimentConfig) -> None:
+    """``env``, ``env_kwargs`` (checked against the env's factory, or VecSimpleSpread's), ``n_envs``, ``vectorized``."""
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
+    from sb3_qmix.envs.suggest import is_known_env_name, known_env_names, unknown_gym_id_message
+
     env = data.get("env", config.env)
     if not isinstance(env, str):
         raise ConfigError(f"{file}: 'env' must be a string, got {env!r}.")
-    if ":" not in env:
-        check_choice(env, _env_names(), file, "env")
+    if ":" not in env and not is_known_env_name(env):  # another mpe2 release's name builds, as in Python
+        check_choice(env, known_env_names(), file, "env")
     config.env = env
     config.env_kwargs = mapping(data.get("env_kwargs"), file, "env_kwargs")
     config.n_envs = None if data.get("n_envs") is None else as_int(data["n_envs"], file, "n_envs", minimum=1)
@@ -305,34 +334,36 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     if vectorized is not None and not isinstance(vectorized, bool):
         raise ConfigError(f"{file}: 'vectorized' must be true, false or null, got {vectorized!r}.")
     config.vectorized = vectorized
-    from sb3_qmix.envs.mpe2_versions import is_simple_spread
-
     uses_vec = vectorized if vectorized is not None else is_simple_spread(env)
     if uses_vec and not is_simple_spread(env):
         raise ConfigError(f"{file}: 'vectorized: true' is only available for env simple_spread_v3 / v4, got {env!r}.")
     try:
         env_params = _env_params(env)
     except ValueError as exc:
-        raise ConfigError(f"{file}: 'env': {exc}") from None
+        raise ConfigError(f"{file}: 'env': {unknown_gym_id_message(env) or exc}", key="env") from None
     if uses_vec:
         from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
         vec_params = signature_params(VecSimpleSpread.__init__, {"self", "n_envs", "reward_aggregation", "seed"})
         allowed_env = sorted([*vec_params, "continuous_actions"])
         for key in config.env_kwargs:
-            if key not in allowed_env:
+            if key not in allowed_env and env_params is not None and key in env_params:
                 raise unknown_key(
                     file, "env_kwargs", key, allowed_env,
                     " (the batched VecSimpleSpread takes fewer keyword arguments than mpe2; set 'vectorized: false' "
-                    "to step mpe2's env with them)",
+                    "to step mpe2's env with them)", suggest=False,
                 )  # fmt: skip
+            if key not in allowed_env:
+                raise unknown_key(file, "env_kwargs", key, allowed_env)
     if env_params is not None:
         for key, value in config.env_kwargs.items():
             if key not in env_params:
                 raise unknown_key(file, "env_kwargs", key, list(env_params))
             config.env_kwargs[key] = check_value(value, env_params[key], file, f"env_kwargs.{key}")
 
-    # policy
+
+def _policy_block(data: Mapping[str, Any], file: str, config: ExperimentConfig) -> None:
+    """``policy`` and ``policy_kwargs`` (checked against the policy and its agent network)."""
     policy = data.get("policy", config.policy)
     check_choice(policy, POLICIES, file, "policy")
     config.policy = policy
@@ -350,17 +381,11 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     if isinstance(config.policy_kwargs.get("optimizer_class"), str):
         optimizer_class(config.policy_kwargs["optimizer_class"])
 
-    config.total_timesteps = as_int(data.get("total_timesteps", config.total_timesteps), file, "total_timesteps", 1)
-    config.seed = as_int(data.get("seed", config.seed), file, "seed", 0)
-    if "name" in data:
-        if not isinstance(data["name"], str) or not re.fullmatch(r"[\w.\-]+", data["name"]):
-            raise ConfigError(
-                f"{file}: 'name' must be a non-empty string of letters, digits, '_', '-', '.', got {data['name']!r}."
-            )
-        config.name = data["name"]
-    config.description = str(data.get("description") or "")
 
-    # algorithm: QMIX keyword arguments
+def _algorithm_block(data: Mapping[str, Any], file: str) -> dict[str, Any]:
+    """:return: the ``algorithm`` block, checked against ``QMIX.__init__`` (a learning rate may be a schedule)."""
+    from sb3_qmix.qmix import QMIX
+
     algorithm = mapping(data.get("algorithm"), file, "algorithm")
     qmix_params = signature_params(QMIX.__init__, _ALGORITHM_EXCLUDED)
     hints = {key: f"{key!r} is a top-level key, not an 'algorithm' one." for key in _ALGORITHM_ELSEWHERE}
@@ -372,6 +397,12 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
             )
         if key == "learning_rate" and isinstance(value, Mapping):  # {start, end, end_fraction}: linear decay
             algorithm[key] = check_linear_schedule(value, file, "algorithm.learning_rate")
+        elif key == "learning_rate" and not is_number(value):
+            raise ConfigError(
+                f"{file}: 'algorithm.learning_rate' must be a number (e.g. 5.0e-4) or a linear schedule "
+                f"{{start: 2.0e-3, end: 2.0e-5}} (optionally with end_fraction), got {value!r}.",
+                key="algorithm.learning_rate",
+            )
         else:
             algorithm[key] = check_value(value, qmix_params[key], file, f"algorithm.{key}")
     if "mixer" in algorithm:
@@ -380,28 +411,20 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
         tf = algorithm["train_freq"]
         if len(tf) != 2 or not is_int(tf[0]) or tf[1] not in ("step", "episode"):
             raise ConfigError(f"{file}: 'algorithm.train_freq' must be an integer or [n, step|episode], got {tf!r}.")
-    config.algorithm = algorithm
+    return algorithm
 
-    # expert
-    if data.get("expert") is not None:
-        config.expert = _expert_settings(mapping(data["expert"], file, "expert"), file)
-        ensemble = algorithm.get("ensemble_size", qmix_params["ensemble_size"].default)
-        if ensemble < 2:
-            raise ConfigError(
-                f"{file}: an 'expert' needs the model's uncertainty from a mixer ensemble, but algorithm.ensemble_size "
-                f"is {ensemble}. Fix: set 'algorithm: {{ensemble_size: 5}}' (any size >= 2)."
-            )
 
-    # eval and checkpoint
-    config.eval = _settings(EvalSettings, data.get("eval"), file, "eval")
-    config.checkpoint = _settings(CheckpointSettings, data.get("checkpoint"), file, "checkpoint")
+def _check_ensemble_for_expert(algorithm: Mapping[str, Any], file: str) -> None:
+    """An expert is gated on the ensemble's uncertainty: refuse a config without an ensemble."""
+    from sb3_qmix.qmix import QMIX
 
-    # tune: each search-space key is checked by validating this config with the key's values in it
-    if data.get("tune") is not None:
-        from sb3_qmix.experiments.search_space import tune_settings
-
-        config.tune = tune_settings(data["tune"], {k: v for k, v in data.items() if k != "tune"}, file)
-    return config
+    default = signature_params(QMIX.__init__, _ALGORITHM_EXCLUDED)["ensemble_size"].default
+    ensemble = algorithm.get("ensemble_size", default)
+    if ensemble < 2:
+        raise ConfigError(
+            f"{file}: an 'expert' needs the model's uncertainty from a mixer ensemble, but algorithm.ensemble_size "
+            f"is {ensemble}. Fix: set 'algorithm: {{ensemble_size: 5}}' (any size >= 2)."
+        )
 
 
 def _settings(cls: type, value: Any, file: str, where: str) -> Any:
@@ -468,9 +491,16 @@ def save_config(config: ExperimentConfig, path: str | os.PathLike[str]) -> None:
 
 
 def __getattr__(name: str) -> Any:
-    # Suites moved to sb3_qmix.experiments.suite, which imports this module: resolved on first use.
+    # Suites moved to sb3_qmix.experiments.suite, which imports this module. The old names still resolve (on
+    # first use, so that this module imports nothing back), with a warning naming the new home.
     if name in ("Suite", "load_suite", "SUITE_KEYS", "EXPERIMENT_KEYS"):
-        from sb3_qmix.experiments import suite
+        import importlib
+        import warnings
 
-        return getattr(suite, name)
+        warnings.warn(
+            f"sb3_qmix.experiments.config.{name} moved: import it from sb3_qmix.experiments.suite (or sb3_qmix.experiments).",
+            DeprecationWarning,
+            stacklevel=2,
+        )
+        return getattr(importlib.import_module("sb3_qmix.experiments.suite"), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

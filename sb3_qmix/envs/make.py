@@ -14,7 +14,8 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.gymma import gymma_factory
-from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, mpe2_names, resolve_mpe2_name
+from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, resolve_mpe2_name
+from sb3_qmix.envs.suggest import unknown_env_name_message, unknown_gym_id_message
 from sb3_qmix.envs.vec_rware import VecRware, rware_port_kwargs, rware_port_problem
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
@@ -70,6 +71,9 @@ def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
         factory = gymma_factory(env)
         if factory is not None:
             return factory
+        message = unknown_gym_id_message(env)  # a module that imports but registers no such id
+        if message is not None:
+            raise ValueError(message)
         return _import_factory(env)  # raises, naming the missing factory
     if env in BUILTIN_ENVS:
         return _import_factory(BUILTIN_ENVS[env])
@@ -78,11 +82,7 @@ def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
         factory = gymma_factory(env)  # an already registered gymnasium id
         if factory is not None:
             return factory
-        raise ValueError(
-            f"Unknown env {env!r}. Known names: {sorted(BUILTIN_ENVS) + mpe2_names()}. "
-            "Fix: use one of them, a 'package.module:factory' path, 'module:gym_id' for a gymnasium "
-            "multi-agent env (e.g. 'rware:rware-tiny-2ag-v2'), or pass a callable returning a ParallelEnv."
-        )
+        raise ValueError(unknown_env_name_message(env))
     module = importlib.import_module(f"mpe2.{installed}")
     return module.parallel_env
 

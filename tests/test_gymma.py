@@ -121,7 +121,7 @@ def test_env_factory_names_gym_ids_and_errors():
     assert callable(env_factory(RWARE)) and callable(env_factory("rware-tiny-2ag-v2"))
     with pytest.raises(ValueError, match="sb3_qmix\\[rware\\]|Cannot import"):
         env_factory("not_a_module_xyz:rware-tiny-2ag-v2")
-    with pytest.raises(ValueError, match="Cannot import env factory"):
+    with pytest.raises(ValueError, match="'rware' registers no gymnasium env 'no-such-env-v0'"):
         env_factory("rware:no-such-env-v0")
     with pytest.raises(TypeError, match="Tuple observation"):
         GymmaParallelEnv(gym.make("CartPole-v1"))

@@ -216,3 +216,25 @@ def make_ma_vec_env(
     vec_env = vec_env_cls([make_slot(i) for i in range(n_envs)], **(vec_env_kwargs or {}))
     vec_env.seed(seed)
     return vec_env
+
+
+DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when a batched port is built from a name
+
+
+def env_from_name(
+    name: str, n_envs: int | None, seed: int | None, env_kwargs: dict[str, Any] | None, vectorized: bool | None
+) -> VecEnv:
+    """The VecEnv QMIX builds from an env name (``QMIX(env=name)`` and ``QMIX.load(env=name)``).
+
+    :param name: an env name for :func:`~sb3_qmix.envs.make_ma_vec_env`.
+    :param n_envs: envs stepped together (``None``: 8 for a batched port, else 1).
+    :param seed: seed of the first env.
+    :param env_kwargs: keyword arguments of the env.
+    :param vectorized: use the batched numpy port, :class:`~sb3_qmix.envs.VecSimpleSpread` or
+        :class:`~sb3_qmix.envs.VecRware` (``None``: wherever one covers the env and its kwargs).
+    :return: the VecEnv.
+    """
+    if vectorized is None and has_vectorized_port(name, env_kwargs):  # ports are checked step by step
+        vectorized = True
+    n_envs = n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
+    return make_ma_vec_env(name, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vectorized=vectorized)

@@ -9,11 +9,10 @@ from typing import Any
 
 from stable_baselines3.common.vec_env import VecEnv
 
-from sb3_qmix.expert import ExpertExplorationCallback
-from sb3_qmix.envs.make import make_ma_vec_env
+from sb3_qmix.envs.make import env_from_name, make_ma_vec_env
 from sb3_qmix.experiments.config import PLANNERS, ConfigError, ExperimentConfig, ExpertSettings
+from sb3_qmix.expert import ExpertExplorationCallback
 from sb3_qmix.qmix import QMIX
-from sb3_qmix.qmix.qmix import env_from_name
 
 
 def make_train_env(config: ExperimentConfig, seed: int | None = None) -> VecEnv:

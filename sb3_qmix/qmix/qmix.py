@@ -29,11 +29,14 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
-from sb3_qmix.envs.adapter import NO_OP, ParallelEnvAdapter, is_parallel_env, unpack_agent_obs
-from sb3_qmix.envs.make import has_vectorized_port, make_ma_vec_env
+from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
+from sb3_qmix.envs.make import env_from_name
+from sb3_qmix.qmix.agent_dicts import check_team_shape, from_agent_dict
 from sb3_qmix.qmix.ensemble import MixerEnsemble
+from sb3_qmix.qmix.ensemble_training import build_ensemble, ensemble_std, train_ensemble_step
 from sb3_qmix.qmix.heads import HeadEnsemble
-from sb3_qmix.qmix.policies import MASKED_Q, AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
+from sb3_qmix.qmix.margin import large_margin_loss
+from sb3_qmix.qmix.policies import AttnPolicy, MlpPolicy, QMIXPolicy, RnnPolicy, masked_argmax
 from sb3_qmix.qmix.returns import lambda_returns
 
 SelfQMIX = TypeVar("SelfQMIX", bound="QMIX")
@@ -43,30 +46,10 @@ ExpertHook = Callable[[dict[str, np.ndarray], np.ndarray, np.ndarray], tuple[np.
 
 DEFAULT_EPISODE_LENGTH = 100  # slot length when the env declares no time limit
 MAX_DEFAULT_SEQUENCE = 100  # longer episodes are learnt from as windows of this many steps by default
-DEFAULT_VECTORIZED_ENVS = 8  # envs stepped together when QMIX builds VecSimpleSpread from a name
 
 
 def _is_pettingzoo(env: Any) -> bool:
     return isinstance(env, AECEnv) or is_parallel_env(env)  # look-alikes of ParallelEnv too
-
-
-def env_from_name(
-    name: str, n_envs: int | None, seed: int | None, env_kwargs: dict[str, Any] | None, vectorized: bool | None
-) -> VecEnv:
-    """The VecEnv QMIX builds from an env name (``QMIX(env=name)`` and ``QMIX.load(env=name)``).
-
-    :param name: an env name for :func:`~sb3_qmix.envs.make_ma_vec_env`.
-    :param n_envs: envs stepped together (``None``: 8 for a batched port, else 1).
-    :param seed: seed of the first env.
-    :param env_kwargs: keyword arguments of the env.
-    :param vectorized: use the batched numpy port, :class:`~sb3_qmix.envs.VecSimpleSpread` or
-        :class:`~sb3_qmix.envs.VecRware` (``None``: wherever one covers the env and its kwargs).
-    :return: the VecEnv.
-    """
-    if vectorized is None and has_vectorized_port(name, env_kwargs):  # ports are checked step by step
-        vectorized = True
-    n_envs = n_envs or (DEFAULT_VECTORIZED_ENVS if vectorized else 1)
-    return make_ma_vec_env(name, n_envs=n_envs, seed=seed, env_kwargs=env_kwargs, vectorized=vectorized)
 
 
 class QMIX(OffPolicyAlgorithm):
@@ -390,28 +373,10 @@ class QMIX(OffPolicyAlgorithm):
 
     def _setup_ensemble(self) -> None:
         self.ensemble = None
-        if self.ensemble_size == 1:
-            return
-        policy = self.policy
-        kwargs: dict[str, Any] = dict(
-            embed_dim=policy.mixer_embed_dim,
-            hypernet_dim=policy.hypernet_dim,
-            lr=self.lr_schedule(1),
-            optimizer_class=policy.optimizer_class,
-            optimizer_kwargs=policy.optimizer_kwargs,
-            # An eighth of the minibatch per member keeps K=5 above 0.7 of K=1's throughput (benchmarks/ensemble_cost.py).
-            batch_size=max(self.batch_size // 8, 1),
-            seed=self.seed,  # its own generator: the main run draws the same numbers with or without it
-        )
-        kwargs.update(self.ensemble_kwargs)
-        # Always hypernetwork mixers, also beside a VDN main mixer: VDN has no weights to disagree on.
-        if getattr(self, "ensemble_type", "mixers") == "heads":
-            n_features = policy.agent_net.q_layer.in_features
-            self.ensemble = HeadEnsemble(
-                self.ensemble_size, policy.n_agents, policy.state_dim, n_features, policy.n_actions, **kwargs
-            ).to(self.device)
-        else:
-            self.ensemble = MixerEnsemble(self.ensemble_size, policy.n_agents, policy.state_dim, **kwargs).to(self.device)
+        if self.ensemble_size > 1:
+            overrides = dict(lr=self.lr_schedule(1), seed=self.seed, **self.ensemble_kwargs)
+            kind = getattr(self, "ensemble_type", "mixers")
+            self.ensemble = build_ensemble(kind, self.ensemble_size, self.policy, self.batch_size, overrides).to(self.device)
 
     def _convert_episodic_train_freq(self) -> None:
         # SB3 cannot count episodes across several envs, nor windows of one: express the same ratio in
@@ -487,12 +452,7 @@ class QMIX(OffPolicyAlgorithm):
         """Ensemble std of ``Q_tot`` at the greedy joint action, in env reward units: ``(n_envs,)``."""
         assert self.ensemble is not None
         state_t = th.as_tensor(state, dtype=th.float32, device=self.device)
-        if isinstance(self.ensemble, HeadEnsemble):
-            std = self.ensemble.std(features, masked_argmax(q, mask), state_t)
-        else:
-            q_greedy = q.masked_fill(~mask, MASKED_Q).amax(dim=-1)  # (n_envs, N) utilities of the greedy actions
-            std = self.ensemble.std(q_greedy, state_t)
-        return std.cpu().numpy() * self._q_unit()
+        return ensemble_std(self.ensemble, q, features, mask, state_t).cpu().numpy() * self._q_unit()
 
     def _hidden_from(self, state: np.ndarray | None, batch_size: int) -> th.Tensor | None:
         """The hidden state a caller passed as ``(B, n_agents, H)`` (zeros when ``None``); ``None`` if not recurrent."""
@@ -601,10 +561,9 @@ class QMIX(OffPolicyAlgorithm):
             if self.max_grad_norm is not None:
                 th.nn.utils.clip_grad_norm_(policy.online_parameters(), self.max_grad_norm)
             policy.optimizer.step()
-            if isinstance(self.ensemble, HeadEnsemble):
-                ensemble_losses.append(self._train_heads(batch, features.detach(), target_features, reward_scale))
-            elif self.ensemble is not None:
-                ensemble_losses.append(self._train_ensemble(batch, q_taken.detach(), q_next, reward_scale))
+            if self.ensemble is not None:
+                member_inputs = (q_taken.detach(), q_next, features.detach(), target_features)
+                ensemble_losses.append(self._train_members(batch, *member_inputs, reward_scale))
             losses.append(loss.item())
             q_taken_means.append(((q_taken.mean(-1) * batch.filled).sum() / n_filled).item() / reward_scale)
             td_abs.append((td_error.abs().sum() / n_filled).item())
@@ -619,90 +578,18 @@ class QMIX(OffPolicyAlgorithm):
         if ensemble_losses:
             self.logger.record("train/ensemble_loss", float(np.mean(ensemble_losses)))
 
-    def _train_ensemble(self, batch: Any, q_taken: th.Tensor, q_next: th.Tensor, reward_scale: float) -> float:
-        """One step of the mixer ensemble on the batch the main update just used.
-
-        Each member fits ``r + gamma * (1 - terminated) * Q_tot_target_k(q_next, s')`` with the main
-        target's utilities ``q_next`` at the double-Q next actions and its own target mixer, on its own
-        bootstrap resample of the minibatch episodes (see :class:`~sb3_qmix.qmix.ensemble.MixerEnsemble`).
-
-        :param batch: the sampled :class:`~sb3_qmix.common.buffers.EpisodeBatch`.
-        :param q_taken: ``(B, T, N)`` detached utilities of the stored actions.
-        :param q_next: ``(B, T, N)`` target utilities at the next actions.
-        :param reward_scale: factor applied to rewards in the TD target.
-        :return: the members' mean loss.
-        """
-        assert isinstance(self.ensemble, MixerEnsemble)
-        (q_taken, q_next, states, filled), td_targets, weights = self._member_batches(
-            batch, reward_scale, q_taken, q_next, batch.state, batch.filled
+    def _train_members(self, batch: Any, q_taken: th.Tensor, q_next: th.Tensor, features: th.Tensor,
+                       target_features: th.Tensor, reward_scale: float) -> float:  # fmt: skip
+        """One step of the ensemble on the batch the main update just used (:func:`train_ensemble_step`)."""
+        assert self.ensemble is not None
+        returns = dict(gamma=self.gamma, td_lambda=self.td_lambda, reward_scale=reward_scale, device=self.device)
+        return train_ensemble_step(
+            self.ensemble, batch, q_taken, q_next, features, target_features, returns, self.max_grad_norm
         )
-        return self.ensemble.train_step(q_taken, q_next, states, filled, td_targets, weights, self.max_grad_norm)
-
-    def _train_heads(self, batch: Any, features: th.Tensor, target_features: th.Tensor, reward_scale: float) -> float:
-        """One step of the bootstrapped Q heads (:class:`~sb3_qmix.qmix.heads.HeadEnsemble`) on the same batch.
-
-        :param batch: the sampled :class:`~sb3_qmix.common.buffers.EpisodeBatch`.
-        :param features: ``(B, T + 1, N, F)`` detached online agent features.
-        :param target_features: ``(B, T, N, F)`` target agent features at the next steps.
-        :param reward_scale: factor applied to rewards in the TD target.
-        :return: the members' mean loss.
-        """
-        assert isinstance(self.ensemble, HeadEnsemble)
-        tensors, td_targets, weights = self._member_batches(
-            batch, reward_scale, features, target_features, batch.actions, batch.action_mask[:, 1:], batch.state, batch.filled
-        )
-        return self.ensemble.train_step(*tensors, td_targets, weights, self.max_grad_norm)
-
-    def _member_batches(
-        self, batch: Any, reward_scale: float, *tensors: th.Tensor
-    ) -> tuple[tuple[th.Tensor, ...], Callable[[th.Tensor], th.Tensor], th.Tensor | None]:
-        """Give each ensemble member its episodes: a bootstrap resample of the minibatch, or all of it weighted.
-
-        :param tensors: ``(B, ...)`` per-episode tensors to hand out.
-        :return: the tensors as ``(K, b, ...)``, the members' TD-target function ``(K, b, T) -> (K, b, T)``,
-            and the ``(K, B)`` member weights (``None`` when resampled).
-        """
-        ensemble = self.ensemble
-        assert ensemble is not None
-        K, (B, T) = ensemble.n_members, batch.rewards.shape
-        weights = batch.bootstrap
-        if weights is None:  # a buffer without stored weights (e.g. loaded from a K=1 run): draw them now
-            weights = th.poisson(th.ones(B, K, device=self.device), generator=ensemble._generator(th.device(self.device)))
-        per_episode = (*tensors, batch.rewards * reward_scale, batch.terminated, batch.filled)
-        idx = ensemble.sample_episodes(weights)  # (K, b) or None
-        if idx is not None:  # each member's own episodes: (B, ...) -> (K, b, ...)
-            out = tuple(x[idx] for x in per_episode)
-            member_weights = None
-        else:  # every member on all episodes, weighted
-            out = tuple(x.expand(K, *x.shape) for x in per_episode)
-            member_weights = weights.T  # (K, B)
-        rewards, terminated, filled = out[-3:]
-
-        def td_targets(q_tot_next: th.Tensor) -> th.Tensor:  # (K, b, T) -> (K, b, T)
-            # Members folded into the batch axis: the same lambda_returns as _td_targets, on (K * b, T).
-            r, d, f, q = (x.reshape(-1, T) for x in (rewards, terminated, filled, q_tot_next))
-            return lambda_returns(r, d, f, q, gamma=self.gamma, td_lambda=self.td_lambda).view(K, -1, T)
-
-        return out[:-3], td_targets, member_weights
 
     def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
-        """DQfD's supervised large-margin loss on the agent utilities of expert-labelled steps.
-
-        ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` with ``l = expert_margin_gap`` for ``a != a_E``
-        and 0 for ``a_E``, over available actions; it is 0 once the expert's action leads all others
-        by the gap, and it pushes ``Q_i(o, a_E)`` up (and the others down) until then.
-
-        :param q: ``(B, T, N, A)`` utilities.
-        :param actions: ``(B, T, N)`` the expert's actions (anything on unlabelled steps).
-        :param mask: ``(B, T, N, A)`` bool available actions.
-        :param weights: ``(B, T)`` 1 on labelled steps (0 elsewhere and on padding).
-        :return: the mean over expert agent-steps (0 when the batch holds none).
-        """
-        margins = th.full_like(q, self.expert_margin_gap).scatter_(-1, actions.unsqueeze(-1), 0.0)
-        best = (q + margins).masked_fill(~mask, MASKED_Q).max(dim=-1).values  # (B, T, N)
-        q_expert = q.gather(-1, actions.unsqueeze(-1)).squeeze(-1)  # (B, T, N)
-        per_step = (best - q_expert).mean(dim=-1)  # (B, T)
-        return (per_step * weights).sum() / weights.sum().clamp(min=1.0)
+        """DQfD's large-margin loss with this model's margin (:func:`~sb3_qmix.qmix.margin.large_margin_loss`)."""
+        return large_margin_loss(q, actions, mask, weights, self.expert_margin_gap)
 
     def _td_targets(self, rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor) -> th.Tensor:
         """One-step (``td_lambda=0``) or TD(lambda) targets over ``(B, T)`` episodes.
@@ -757,47 +644,13 @@ class QMIX(OffPolicyAlgorithm):
         return (actions_np[0] if single else actions_np), new_state
 
     def _check_obs_shape(self, observation: dict[str, Any]) -> None:
-        """Raise a clear error when the observation is not this model's team (agents, sizes)."""
-        for key in ("obs", "action_mask"):
-            if key not in observation:
-                raise ValueError(f"The observation has no {key!r} entry. Fix: pass the adapter's Dict observation.")
-            expected = tuple(self.observation_space[key].shape)  # type: ignore[index]
-            got = tuple(np.shape(observation[key]))
-            if got[-len(expected) :] != expected or len(got) not in (len(expected), len(expected) + 1):
-                raise ValueError(
-                    f"observation[{key!r}] has shape {got}; this model expects {expected} for one env or "
-                    f"(n_envs, {', '.join(map(str, expected))}) for a batch ({expected[0]} agents). Fix: pass "
-                    "observations of the env the model was trained on (the same number of agents)."
-                )
+        check_team_shape(observation, self.observation_space)  # type: ignore[arg-type]
 
     def _from_agent_dict(self, agent_obs: dict[str, Any]) -> dict[str, Any]:
-        if self.agent_names is None:
-            raise ValueError("This model does not know its agents' names. Fix: pass the adapter's Dict observation.")
-        unknown = set(agent_obs) - set(self.agent_names)
-        if unknown:
-            raise ValueError(f"Unknown agents {sorted(unknown)}; this model was trained with {self.agent_names}.")
-        n_agents, obs_dim = self.observation_space["obs"].shape  # type: ignore[index]
-        n_actions = int(self.action_space.nvec[0])  # type: ignore[attr-defined]
-        obs = np.zeros((n_agents, obs_dim), dtype=np.float32)
-        mask = np.zeros((n_agents, n_actions), dtype=np.int8)
-        every_action = np.ones(n_actions, dtype=np.int8)  # the model does not know each agent's own count
-        expected = getattr(self, "agent_obs_dims", None)
-        for i, agent in enumerate(self.agent_names):
-            if agent in agent_obs:
-                obs[i], mask[i] = unpack_agent_obs(agent_obs[agent], obs_dim, every_action)
-                raw = agent_obs[agent]
-                size = int(np.size(raw["observation"] if isinstance(raw, dict) and "observation" in raw else raw))
-                if expected is not None and size != expected[i]:
-                    raise ValueError(
-                        f"{agent}'s observation has {size} entries; this model was trained on {expected[i]} "
-                        f"({n_agents} agents {self.agent_names}). Fix: pass observations of the env the model was "
-                        "trained on (the same number of agents, e.g. simple_spread's N)."
-                    )
-            else:  # an agent that left: only the no-op, as the adapter does
-                mask[i, NO_OP] = 1
-        return {"obs": obs, "action_mask": mask, "present": set(agent_obs)}
+        return from_agent_dict(
+            agent_obs, self.agent_names, self.observation_space, self.action_space, getattr(self, "agent_obs_dims", None)
+        )
 
-    # ------------------------------------------------------------------ saving
     def set_env(self, env: GymEnv, force_reset: bool = True) -> None:
         """SB3's ``set_env``, which first says when the env's team differs from the model's.
 

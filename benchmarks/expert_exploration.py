@@ -93,7 +93,7 @@ def run_one(args: argparse.Namespace, seed: int, arm: str, overrides: dict) -> d
             target_query_rate=args.target_query_rate,
             max_query_fraction=args.max_query_fraction,
             plan_horizon=args.plan_horizon,
-            expert_margin=(args.expert_margin or 1.0) if arm == "margin" else None,
+            margin_loss_weight=(args.expert_margin or 1.0) if arm == "margin" else None,
         )
         callbacks.insert(0, expert)
     start = time.perf_counter()

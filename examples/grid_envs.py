@@ -51,7 +51,7 @@ def main(argv: list[str] | None = None) -> None:
     model = QMIX("MlpPolicy", lbf, gamma=0.9, ensemble_size=5, learning_starts=args.learning_starts, seed=args.seed)
     expert = ExpertExplorationCallback(
         LbfPlanner(lbf), uncertainty_threshold="adaptive", target_query_rate=0.2, max_query_fraction=0.3,
-        plan_horizon=1, expert_margin=1.0, expert_margin_gap=0.8,
+        plan_horizon=1, margin_loss_weight=1.0, margin=0.8,
     )  # fmt: skip
     model.learn(total_timesteps=args.total_timesteps, callback=expert)
     print(f"trained {args.total_timesteps} steps; the expert acted at {expert.n_expert_steps} of {expert.n_steps} env steps")

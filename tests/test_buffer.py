@@ -97,12 +97,12 @@ def one_step_episodes(buf: EpisodeReplayBuffer, values: list[float], expert: lis
         buf.add(batch([value]), batch([value + 0.5]), np.zeros((1, 2)), np.zeros(1), np.array([True]), [{}])
 
 
-def test_expert_share_draws_that_part_of_every_minibatch_from_expert_episodes():
+def test_expert_batch_share_draws_that_part_of_every_minibatch_from_expert_episodes():
     np.random.seed(0)
     buf = EpisodeReplayBuffer(100, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=1)
     one_step_episodes(buf, list(range(100)), [v == 7 for v in range(100)])  # 1 expert episode in 100
     assert buf.sample(20).expert.sum() <= 2, "uniform by default"
-    buf.expert_share = 0.25
+    buf.expert_batch_share = 0.25
     for _ in range(5):
         assert buf.sample(20).expert.sum() >= 5
 
@@ -149,7 +149,7 @@ def test_gated_episodes_through_a_wrapping_buffer_leave_the_demonstrations_prote
     rng = np.random.default_rng(0)
     np.random.seed(0)
     buf = EpisodeReplayBuffer(2_500, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=25)
-    buf.protected_fraction, buf.expert_share = 0.25, 0.25
+    buf.protected_fraction, buf.expert_batch_share = 0.25, 0.25
     for i in range(40):
         play_episode(buf, -1.0 - i, 25, 1.0, rng)
     for i in range(300):
@@ -161,7 +161,7 @@ def test_gated_episodes_through_a_wrapping_buffer_leave_the_demonstrations_prote
     assert buf.expert[buf.complete & ~buf.is_demo()].mean() == pytest.approx(0.2, abs=0.03), "their expert steps stay"
     share = demo_share(buf, lambda m: m < 0)
     assert share == pytest.approx(0.25, abs=0.02), share
-    buf.expert_share = 0.0
+    buf.expert_batch_share = 0.0
     assert demo_share(buf, lambda m: m < 0) == pytest.approx(0.25, abs=0.03), "uniform: the demonstrations' own share"
 
 
@@ -169,7 +169,7 @@ def test_demonstration_share_is_a_share_of_transitions_when_demonstrations_are_s
     rng = np.random.default_rng(1)
     np.random.seed(1)
     buf = EpisodeReplayBuffer(5_000, OBS_SPACE, ACT_SPACE, device="cpu", n_envs=1, max_episode_length=25)
-    buf.expert_share = 0.4
+    buf.expert_batch_share = 0.4
     for i in range(30):
         play_episode(buf, -1.0 - i, 8, 1.0, rng)  # the expert finishes in 8 steps
         play_episode(buf, float(i), 25, 0.0, rng)

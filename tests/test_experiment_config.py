@@ -238,7 +238,7 @@ def test_the_papers_expert_configs_pin_the_papers_mechanism_not_the_recipe():
     # recipe) would add an expert warm-up, a margin loss and a demonstration share.
     for name in ("exp3_qmix_astar", "exp4_qmix_llm", "exp5_qmix_llm_finetuned", "control_random_expert", "ablation_base"):
         kwargs = load_config(CONFIGS / f"{name}.yaml").expert.callback_kwargs
-        assert kwargs["warmup_expert_fraction"] == 0.0 and kwargs["expert_margin"] is None, name
+        assert kwargs["warmup_expert_fraction"] == 0.0 and kwargs["margin_loss_weight"] is None, name
         assert kwargs["expert_batch_share"] is None and kwargs["protected_fraction"] == 0.0, name
     recipe = load_suite(CONFIGS / "expert_suite.yaml").experiments["astar"].expert.callback_kwargs
     assert recipe == {}, "the expert suite measures the callback's defaults"

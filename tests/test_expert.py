@@ -418,22 +418,23 @@ def test_max_queries_and_max_planner_seconds_cap_every_query():
 
 
 def test_margin_weight_follows_its_schedule_and_is_restored():
-    model = qmix(ensemble_size=2, n_envs=2, expert_margin=0.0)
-    cb = ExpertExplorationCallback(ConstPlanner(), expert_margin=lambda progress: 2.0 * progress, expert_margin_gap=0.5)
+    model = qmix(ensemble_size=2, n_envs=2, margin_loss_weight=0.0)
+    cb = ExpertExplorationCallback(ConstPlanner(), margin_loss_weight=lambda progress: 2.0 * progress, margin=0.5)
     attached(model, cb)
-    assert model.expert_margin == pytest.approx(2.0) and model.expert_margin_gap == 0.5
+    assert model.margin_loss_weight == pytest.approx(2.0) and model.margin == 0.5
     model._current_progress_remaining = 0.25
     cb.update_locals({"dones": np.zeros(2, dtype=bool)})
     cb.on_step()
-    assert model.expert_margin == pytest.approx(0.5)
+    assert model.margin_loss_weight == pytest.approx(0.5)
     cb.on_training_end()
-    assert model.expert_margin == 0.0 and model.expert_margin_gap == 0.8
+    assert model.margin_loss_weight == 0.0 and model.margin == 0.8
     decaying = attached(
-        qmix(ensemble_size=2, n_envs=2), ExpertExplorationCallback(ConstPlanner(), expert_margin=1.0, expert_margin_decay=0.5)
+        qmix(ensemble_size=2, n_envs=2),
+        ExpertExplorationCallback(ConstPlanner(), margin_loss_weight=1.0, margin_loss_decay=0.5),
     )
     decaying.model._current_progress_remaining = 0.75  # a quarter through: half of the decay
     decaying.on_step()
-    assert decaying.model.expert_margin == pytest.approx(0.5)
+    assert decaying.model.margin_loss_weight == pytest.approx(0.5)
 
 
 # ---------------------------------------------------------------------- failures
@@ -514,7 +515,7 @@ def test_callback_in_a_callback_list_with_eval_and_checkpoint(tmp_path):
     for key in ("expert/query_rate", "expert/n_queries", "expert/failures", "expert/threshold", "train/margin_loss"):
         assert key in header, key
     # Removed at the end, margin restored; a checkpoint saved with the hook installed loads without it.
-    assert model.expert_hook is None and model.expert_margin == 0.0
+    assert model.expert_hook is None and model.margin_loss_weight == 0.0
     loaded = QMIX.load(tmp_path / "qmix_300_steps.zip", env=spread())
     assert loaded.expert_hook is None and loaded.ensemble is not None
     loaded.learn(50)  # trains alone
@@ -556,7 +557,7 @@ def test_expert_steps_are_recorded(tmp_path):
 
 # ---------------------------------------------------------------------- margin loss
 def test_margin_loss_values_and_gradient_raise_the_expert_action():
-    model = qmix(ensemble_size=1, expert_margin_gap=0.8)
+    model = qmix(ensemble_size=1, margin=0.8)
     q = th.tensor([[[[1.0, 0.0, 0.0], [0.0, 0.0, 0.0]]]])  # (B=1, T=1, N=2, A=3)
     actions, mask, weights = th.tensor([[[0, 0]]]), th.ones(1, 1, 2, 3, dtype=th.bool), th.ones(1, 1)
     # Agent 0 leads by 1 >= 0.8: no loss; agent 1 ties: loss 0.8.
@@ -583,9 +584,9 @@ def test_margin_loss_values_and_gradient_raise_the_expert_action():
     assert gap() > start + 0.5 and gap() > 0
 
 
-def test_expert_margin_in_train_raises_q_of_the_expert_action():
+def test_margin_loss_weight_in_train_raises_q_of_the_expert_action():
     def run(margin: float) -> float:
-        model = qmix(ensemble_size=1, expert_margin=margin, learning_rate=3e-3, seed=3)
+        model = qmix(ensemble_size=1, margin_loss_weight=margin, learning_rate=3e-3, seed=3)
 
         def hook(obs, actions, uncertainty):  # the "expert" always does no-op
             return np.zeros_like(actions), np.ones(len(actions), bool)
@@ -753,7 +754,7 @@ def test_advice_labels_the_agents_own_steps_and_the_margin_loss_learns_it():
         ConstPlanner(action=3),
         max_query_fraction=0.0,
         advice_fraction=1.0,
-        expert_margin=5.0,
+        margin_loss_weight=5.0,
         warmup_steps=100,
         warmup_expert_fraction=0.0,
     )
@@ -775,3 +776,24 @@ def test_default_warmup_is_10k_steps_at_most_a_tenth_of_the_run_and_at_least_lea
         model._total_timesteps = total
         assert cb.warmup_length == expected
     assert ExpertExplorationCallback(ConstPlanner(), warmup_steps=7).warmup_length == 7
+
+
+def test_old_margin_names_still_work_with_a_deprecation_warning(tmp_path):
+    # DQfD's terms: the loss weight lambda is margin_loss_weight, the margin l(a_E, a) is margin.
+    with pytest.warns(DeprecationWarning, match="expert_margin is deprecated: use margin_loss_weight"):
+        model = qmix(ensemble_size=2, expert_margin=0.7)
+    with pytest.warns(DeprecationWarning, match="expert_margin_gap is deprecated: use margin"):
+        assert qmix(ensemble_size=2, expert_margin_gap=0.3).margin == 0.3
+    assert model.margin_loss_weight == 0.7
+    with pytest.warns(DeprecationWarning):
+        assert model.expert_margin == 0.7
+    with pytest.warns(DeprecationWarning, match="expert_margin_decay is deprecated"):
+        cb = ExpertExplorationCallback(ConstPlanner(), expert_margin=2.0, expert_margin_gap=0.5, expert_margin_decay=0.5)
+    assert (cb.demonstrations.margin_loss_weight, cb.demonstrations.margin, cb.demonstrations.margin_loss_decay) == (
+        2.0,
+        0.5,
+        0.5,
+    )
+    model.__dict__["expert_margin"] = 0.9  # a model saved before the rename
+    model.save(tmp_path / "old.zip")
+    assert QMIX.load(tmp_path / "old.zip").margin_loss_weight == 0.9

@@ -16,18 +16,18 @@ experiments:
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_expert_fraction: 0.0}
   - name: warmup_dqfd
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0}
   # the same without a reserved share of the minibatch and without protected slots
   - name: warmup_margin
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: null, protected_fraction: 0.0,
+               margin_loss_weight: 1.0, expert_batch_share: null, protected_fraction: 0.0,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0}

@@ -17,6 +17,6 @@ expert:
   # no margin loss, no demonstration share. The callback's defaults (the measured recipe) turn them
   # on; examples/configs/expert_suite.yaml measures that recipe.
   warmup_expert_fraction: 0.0
-  expert_margin: null
+  margin_loss_weight: null
   expert_batch_share: null
   protected_fraction: 0.0

@@ -17,6 +17,6 @@ expert:
   max_query_fraction: 0.005
   # The paper's mechanism only, as in exp3_qmix_astar.yaml (no warm-up, margin or demonstration share).
   warmup_expert_fraction: 0.0
-  expert_margin: null
+  margin_loss_weight: null
   expert_batch_share: null
   protected_fraction: 0.0

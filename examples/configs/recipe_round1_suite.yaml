@@ -16,24 +16,24 @@ experiments:
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25}
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25}
   # + the first 10k steps played by the expert instead of random actions
   - name: warmup_dqfd
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0}
   # + JSRL: the expert plays the first h ~ U{0..h_max} steps, h_max from 25 to 0 over half the run
   - name: jsrl_dqfd
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                jump_start_steps: 25, jump_start_fraction: 0.5}
   - name: all
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0, jump_start_steps: 25, jump_start_fraction: 0.5}

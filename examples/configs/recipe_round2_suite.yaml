@@ -9,29 +9,29 @@ experiments:
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0, advice_fraction: 0.5}
   - name: warmup_dqfd_advice100
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0, advice_fraction: 1.0}
   - name: warmup20k_dqfd
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 20_000, warmup_expert_fraction: 1.0}
   - name: warmup_dqfd_margin3
     config: recipe_base.yaml
     overrides:
       expert: {planner: astar, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 3.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 3.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0}
   - name: warmup_dqfd_advice100_random
     config: recipe_base.yaml
     overrides:
       expert: {planner: random, target_query_rate: 0.2, max_query_fraction: 0.25,
-               expert_margin: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
+               margin_loss_weight: 1.0, expert_batch_share: 0.25, protected_fraction: 0.25,
                warmup_steps: 10_000, warmup_expert_fraction: 1.0, advice_fraction: 1.0}

@@ -48,7 +48,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
     ``demo_threshold`` of its steps were chosen by the expert. Episodes the expert played
     (warm-up) and the windows of an expert-played prefix (jump start) are demonstrations; an
     episode of the learner's with some expert steps from an uncertainty gate (20% of its steps,
-    say) is not. ``expert_share`` and ``protected_fraction`` act on demonstrations only.
+    say) is not. ``expert_batch_share`` and ``protected_fraction`` act on demonstrations only.
 
     :param buffer_size: capacity in transitions (SB3's unit); it holds
         ``buffer_size // max_episode_length`` episodes.
@@ -128,7 +128,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self._bootstrap_rng = np.random.default_rng(bootstrap_seed)
         # Demonstration handling (DQfD): a share of every minibatch's transitions from demonstrations, and
         # demonstration slots kept from being overwritten while they hold at most protected_fraction of the buffer.
-        self.expert_share = 0.0
+        self.expert_batch_share = 0.0  # (ExpertExplorationCallback's argument of the same name sets it)
         self.protected_fraction = 0.0
         self.complete = np.zeros(E, dtype=bool)  # only finished slots are sampled
         self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
@@ -143,7 +143,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
         # Buffers pickled by earlier versions: derive what they did not store.
         self.__dict__.update(state)
         if "has_expert" not in state and "expert_steps" not in state:  # before demonstrations were tracked
-            self.expert_share, self.protected_fraction = 0.0, 0.0
+            self.expert_batch_share, self.protected_fraction = 0.0, 0.0
+        if "expert_share" in self.__dict__:  # the setting's old name
+            self.expert_batch_share = self.__dict__.pop("expert_share")
         self.__dict__.pop("has_expert", None)  # (any expert step: replaced by the share rule)
         if "labels" not in state:
             self.labels = np.where(self.expert[..., None] > 0, self.actions, -1)
@@ -318,8 +320,8 @@ class EpisodeReplayBuffer(ReplayBuffer):
     def sample(self, batch_size: int, env: VecNormalize | None = None) -> EpisodeBatch:  # type: ignore[override]
         """Sample ``batch_size`` finished slots uniformly (with replacement if fewer are held).
 
-        With ``expert_share > 0`` (and both demonstrations and other slots held), demonstrations
-        make up ``expert_share`` of the minibatch's transitions in expectation: ``n`` slots are
+        With ``expert_batch_share > 0`` (and both demonstrations and other slots held), demonstrations
+        make up ``expert_batch_share`` of the minibatch's transitions in expectation: ``n`` slots are
         drawn from the demonstrations and the rest from the other slots, with ``n`` chosen from the
         two groups' mean lengths (demonstrations are often shorter: an expert finishes sooner).
 
@@ -330,7 +332,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         candidates = np.flatnonzero(self.complete)
         if candidates.size == 0:
             raise RuntimeError("The replay buffer holds no finished episode yet. Fix: raise learning_starts.")
-        share = getattr(self, "expert_share", 0.0)
+        share = getattr(self, "expert_batch_share", 0.0)
         if share > 0.0:
             demo = self.is_demo()
             demos, others = np.flatnonzero(demo), np.flatnonzero(self.complete & ~demo)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -17,6 +18,16 @@ from sb3_qmix.expert.planner_calls import PlannerCaller
 from sb3_qmix.expert.recording import ExpertStepRecorder, ObsSlice, Recorder
 from sb3_qmix.expert.schedules import HandOverSchedule
 from sb3_qmix.expert.validation import check_count, check_fraction
+
+_UNSET: Any = object()  # a deprecated argument not given (None means something for some of them)
+
+
+def _renamed(old_value: Any, old_name: str, value: Any, name: str) -> Any:
+    """:return: ``value``, or ``old_value`` given under the deprecated ``old_name`` (with a warning)."""
+    if old_value is _UNSET:
+        return value
+    warnings.warn(f"{old_name} is deprecated: use {name} (the same setting).", DeprecationWarning, stacklevel=3)
+    return old_value
 
 
 class ExpertExplorationCallback(BaseCallback):
@@ -45,7 +56,7 @@ class ExpertExplorationCallback(BaseCallback):
       chooses its joint action (``plan_horizon`` steps in a row).
 
     Transitions the expert chose are stored with ``replay_buffer.expert = 1``. While the callback
-    trains, QMIX can add DQfD's large-margin loss on them (``expert_margin``, a weight or a
+    trains, QMIX can add DQfD's large-margin loss on them (``margin_loss_weight``, a weight or a
     schedule) and draw a fixed share of every minibatch's transitions from *demonstrations*
     (``expert_batch_share``), whose slots are kept from being overwritten up to
     ``protected_fraction`` of the buffer (Hester et al. 2018). A stored episode (or window of a
@@ -106,11 +117,11 @@ class ExpertExplorationCallback(BaseCallback):
         (1 -> 0) giving the probability in [0, 1] that an eligible new gated query is made.
     :param plan_horizon: steps an env stays with the expert once the gate hands it over, without
         a new uncertainty check (per env; it ends early at the episode's end or on a failure).
-    :param expert_margin: weight ``lambda`` of QMIX's large-margin loss on expert steps while this
+    :param margin_loss_weight: weight ``lambda`` of QMIX's large-margin loss on expert steps while this
         callback trains: a float, or a function of SB3's progress remaining (1 -> 0), e.g.
-        ``LinearSchedule(1.0, 0.0, 0.5)`` to anneal it (``None``: keep the model's ``expert_margin``).
-    :param expert_margin_gap: the margin ``l(a_E, a)`` of that loss (DQfD: 0.8), as ``QMIX(expert_margin_gap=)``.
-    :param expert_margin_decay: anneal a float ``expert_margin`` linearly to 0 over this fraction of
+        ``LinearSchedule(1.0, 0.0, 0.5)`` to anneal it (``None``: keep the model's ``margin_loss_weight``).
+    :param margin: the margin ``l(a_E, a)`` of that loss (DQfD: 0.8), as ``QMIX(margin=)``.
+    :param margin_loss_decay: anneal a float ``margin_loss_weight`` linearly to 0 over this fraction of
         training (``None``: constant), the YAML-friendly form of a schedule.
     :param expert_batch_share: fraction of every minibatch's transitions drawn from demonstrations
         (``None``: none reserved, episodes drawn uniformly).
@@ -131,6 +142,9 @@ class ExpertExplorationCallback(BaseCallback):
         (see :meth:`on_expert_step`), e.g. to build a fine-tuning dataset.
     :param seed: seed of the callback's draws (schedule, warm-up, jump start; ``None``: the model's seed).
     :param verbose: 1 prints a summary when training ends.
+    :param expert_margin: deprecated name of ``margin_loss_weight``.
+    :param expert_margin_gap: deprecated name of ``margin``.
+    :param expert_margin_decay: deprecated name of ``margin_loss_decay``.
     """
 
     COUNTERS = (
@@ -160,9 +174,9 @@ class ExpertExplorationCallback(BaseCallback):
         advice_fraction: float = 0.0,
         query_schedule: Callable[[float], float] | None = None,
         plan_horizon: int = 1,
-        expert_margin: float | Callable[[float], float] | None = 1.0,
-        expert_margin_gap: float = 0.8,
-        expert_margin_decay: float | None = None,
+        margin_loss_weight: float | Callable[[float], float] | None = 1.0,
+        margin: float = 0.8,
+        margin_loss_decay: float | None = None,
         expert_batch_share: float | None = 0.25,
         protected_fraction: float = 0.25,
         demo_threshold: float = 0.5,
@@ -174,6 +188,9 @@ class ExpertExplorationCallback(BaseCallback):
         recorder: Recorder | None = None,
         seed: int | None = None,
         verbose: int = 0,
+        expert_margin: Any = _UNSET,
+        expert_margin_gap: Any = _UNSET,
+        expert_margin_decay: Any = _UNSET,
     ) -> None:
         super().__init__(verbose)
         check_count("plan_horizon", plan_horizon, low=1)
@@ -182,8 +199,11 @@ class ExpertExplorationCallback(BaseCallback):
         self.gate = UncertaintyGate(uncertainty_threshold, target_query_rate, int(plan_horizon), window, adapt_rate)
         self.budget = QueryBudget(max_query_fraction, max_queries, max_planner_seconds)
         self.schedule = HandOverSchedule(warmup_steps, warmup_expert_fraction, jump_start_steps, jump_start_fraction)
+        margin_loss_weight = _renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
+        margin = _renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
+        margin_loss_decay = _renamed(expert_margin_decay, "expert_margin_decay", margin_loss_decay, "margin_loss_decay")
         self.demonstrations = DemonstrationSettings(
-            expert_margin, expert_margin_gap, expert_margin_decay, expert_batch_share, protected_fraction, demo_threshold
+            margin_loss_weight, margin, margin_loss_decay, expert_batch_share, protected_fraction, demo_threshold
         )
         self.recorder = ExpertStepRecorder(record, record_path, recorder)
         self.planner = planner

@@ -52,6 +52,14 @@ def _is_pettingzoo(env: Any) -> bool:
     return isinstance(env, AECEnv) or is_parallel_env(env)  # look-alikes of ParallelEnv too
 
 
+def _renamed(old_value: Any, old_name: str, value: Any, name: str) -> Any:
+    """:return: ``value``, or ``old_value`` given under the deprecated ``old_name`` (with a warning)."""
+    if old_value is None:
+        return value
+    warnings.warn(f"{old_name} is deprecated: use {name} (the same setting).", DeprecationWarning, stacklevel=3)
+    return old_value
+
+
 class QMIX(OffPolicyAlgorithm):
     """QMIX: monotonic value factorisation for cooperative multi-agent RL.
 
@@ -103,11 +111,11 @@ class QMIX(OffPolicyAlgorithm):
     :param ensemble_kwargs: keyword arguments of the ensemble class
         (``embed_dim``, ``hypernet_dim``, ``batch_size``, ``optimizer_kwargs``, ...; by default the
         policy's widths and optimizer, and an eighth of ``batch_size`` episodes per member and update).
-    :param expert_margin: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
+    :param margin_loss_weight: weight ``lambda`` of DQfD's large-margin loss (Hester et al., 2018) on the
         agent utilities of steps whose expert joint action ``a_E`` is known (the expert played it, or
         advised it on the learner's own step), ``max_a [Q_i(o, a) + l(a_E, a)] - Q_i(o, a_E)`` (0: off).
         :class:`~sb3_qmix.expert.ExpertExplorationCallback` sets it while it trains.
-    :param expert_margin_gap: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
+    :param margin: the margin ``l(a_E, a)`` for ``a != a_E`` (DQfD: 0.8), in the units the
         utilities are trained in (rewards divided by their running std when ``normalize_reward``).
     :param max_episode_length: the env's episode length; read from its time limit when ``None``.
     :param sequence_length: steps per stored sequence. Episodes longer than this are stored and
@@ -132,6 +140,8 @@ class QMIX(OffPolicyAlgorithm):
     :param seed: random seed.
     :param device: torch device.
     :param _init_setup_model: build the networks now (False when loading).
+    :param expert_margin: deprecated name of ``margin_loss_weight``.
+    :param expert_margin_gap: deprecated name of ``margin``.
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {
@@ -166,8 +176,8 @@ class QMIX(OffPolicyAlgorithm):
         ensemble_size: int = 1,
         ensemble_type: str = "mixers",
         ensemble_kwargs: dict[str, Any] | None = None,
-        expert_margin: float = 0.0,
-        expert_margin_gap: float = 0.8,
+        margin_loss_weight: float = 0.0,
+        margin: float = 0.8,
         max_episode_length: int | None = None,
         sequence_length: int | None = None,
         burn_in: int | None = None,
@@ -182,6 +192,8 @@ class QMIX(OffPolicyAlgorithm):
         seed: int | None = None,
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
+        expert_margin: float | None = None,
+        expert_margin_gap: float | None = None,
     ) -> None:
         #: the env's name and keyword arguments when it was given by name (saved with the model, so that
         #: ``sb3-qmix eval`` and ``QMIX.load(path, env=model.env_name)`` find it again); else ``None``
@@ -244,10 +256,12 @@ class QMIX(OffPolicyAlgorithm):
             raise ValueError(f"Unknown ensemble_type {ensemble_type!r}. Fix: use 'mixers' or 'heads'.")
         self.ensemble_type = ensemble_type
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
-        if expert_margin < 0 or expert_margin_gap < 0:
-            raise ValueError(f"expert_margin and expert_margin_gap must be >= 0, got {expert_margin}, {expert_margin_gap}.")
-        self.expert_margin = expert_margin
-        self.expert_margin_gap = expert_margin_gap
+        margin_loss_weight = _renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
+        margin = _renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
+        if margin_loss_weight < 0 or margin < 0:
+            raise ValueError(f"margin_loss_weight and margin must be >= 0, got {margin_loss_weight}, {margin}.")
+        self.margin_loss_weight = margin_loss_weight
+        self.margin = margin
         self.ensemble: MixerEnsemble | HeadEnsemble | None = None
         # Called at every acting step while learning (see _sample_action); None: the agent acts alone.
         self.expert_hook: ExpertHook | None = None
@@ -264,6 +278,28 @@ class QMIX(OffPolicyAlgorithm):
         self._hidden: th.Tensor | None = None  # acting hidden state of recurrent agents, (n_envs, n_agents, H)
         if _init_setup_model:
             self._setup_model()
+
+    @property
+    def expert_margin(self) -> float:
+        """Deprecated name of :attr:`margin_loss_weight` (DQfD's loss weight, not its margin)."""
+        warnings.warn("QMIX.expert_margin is deprecated: use QMIX.margin_loss_weight.", DeprecationWarning, stacklevel=2)
+        return self.margin_loss_weight
+
+    @expert_margin.setter
+    def expert_margin(self, value: float) -> None:
+        warnings.warn("QMIX.expert_margin is deprecated: use QMIX.margin_loss_weight.", DeprecationWarning, stacklevel=2)
+        self.margin_loss_weight = value
+
+    @property
+    def expert_margin_gap(self) -> float:
+        """Deprecated name of :attr:`margin` (DQfD's margin)."""
+        warnings.warn("QMIX.expert_margin_gap is deprecated: use QMIX.margin.", DeprecationWarning, stacklevel=2)
+        return self.margin
+
+    @expert_margin_gap.setter
+    def expert_margin_gap(self, value: float) -> None:
+        warnings.warn("QMIX.expert_margin_gap is deprecated: use QMIX.margin.", DeprecationWarning, stacklevel=2)
+        self.margin = value
 
     @property
     def mixer(self) -> str:
@@ -310,6 +346,9 @@ class QMIX(OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         legacy_mixer = self.__dict__.pop("mixer", None)  # saved before the rename to mixer_kind
+        for old, new in (("expert_margin", "margin_loss_weight"), ("expert_margin_gap", "margin")):  # (old saves)
+            if old in self.__dict__:
+                setattr(self, new, self.__dict__.pop(old))
         if isinstance(legacy_mixer, str):
             self.mixer_kind = legacy_mixer
         self._check_spaces()
@@ -519,7 +558,7 @@ class QMIX(OffPolicyAlgorithm):
         ``Q_tot(s_t, u_t) = mixer(Q_i(o_i, u_i) for the stored actions u_t, s_t)`` and the target
         ``r_t + gamma * (1 - terminated_t) * Q_tot_target(s_{t+1}, u*)``, where ``u*`` maximises the
         online utilities over available actions (double Q). Time-limit cuts are not terminations,
-        so they bootstrap. With ``expert_margin > 0`` the large-margin loss on expert-labelled steps is added
+        so they bootstrap. With ``margin_loss_weight > 0`` the large-margin loss on expert-labelled steps is added
         (:meth:`_margin_loss`); with an ensemble, its members then take one step on the same batch.
         Nothing happens while the buffer holds no finished episode or window yet.
         """
@@ -549,12 +588,12 @@ class QMIX(OffPolicyAlgorithm):
             td_error = (q_tot - target) * batch.filled
             n_filled = batch.filled.sum().clamp(min=1.0)
             loss = td_error.pow(2).sum() / n_filled
-            if self.expert_margin > 0.0:
+            if self.margin_loss_weight > 0.0:
                 # Steps with the expert's joint action: those it played and those it advised on.
                 labelled = (batch.labels >= 0).all(dim=-1).float() * batch.filled  # (B, T)
                 labels = batch.labels.clamp(min=0)
                 margin_loss = self._margin_loss(q[:, :-1], labels, batch.action_mask[:, :-1], labelled)
-                loss = loss + self.expert_margin * margin_loss
+                loss = loss + self.margin_loss_weight * margin_loss
                 margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
             loss.backward()
@@ -589,7 +628,7 @@ class QMIX(OffPolicyAlgorithm):
 
     def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
         """DQfD's large-margin loss with this model's margin (:func:`~sb3_qmix.qmix.margin.large_margin_loss`)."""
-        return large_margin_loss(q, actions, mask, weights, self.expert_margin_gap)
+        return large_margin_loss(q, actions, mask, weights, self.margin)
 
     def _td_targets(self, rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor) -> th.Tensor:
         """One-step (``td_lambda=0``) or TD(lambda) targets over ``(B, T)`` episodes.

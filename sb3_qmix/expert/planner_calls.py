@@ -12,8 +12,12 @@ import numpy as np
 
 
 def available_actions(actions: np.ndarray, mask: np.ndarray) -> np.ndarray:
-    """:return: ``(k,)`` True where every agent's action of ``actions (k, n_agents)`` is in range and available
-    under ``mask (k, n_agents, n_actions)``."""
+    """Which joint actions are valid.
+
+    :param actions: ``(k, n_agents)`` int actions.
+    :param mask: ``(k, n_agents, n_actions)`` available actions.
+    :return: ``(k,)`` True where every agent's action is in range and available.
+    """
     n_actions = mask.shape[-1]
     in_range = (actions >= 0) & (actions < n_actions)
     picked = np.take_along_axis(mask, np.clip(actions, 0, n_actions - 1)[..., None], axis=-1)[..., 0]

@@ -46,8 +46,13 @@ class HandOverSchedule:
         self.warmup_expert = np.zeros(0, dtype=bool)  # (n_envs,) this warm-up episode is the expert's
 
     def warmup_length(self, learning_starts: int, total_timesteps: int) -> int:
-        """:return: ``warmup_steps``, or (``None``) the larger of ``learning_starts`` and 10,000 steps,
-        at most a tenth of ``total_timesteps``."""
+        """The warm-up's length in env steps.
+
+        :param learning_starts: the model's ``learning_starts``.
+        :param total_timesteps: this ``learn`` call's budget.
+        :return: ``warmup_steps``, or (``None``) the larger of ``learning_starts`` and 10,000 steps,
+            at most a tenth of ``total_timesteps``.
+        """
         if self.warmup_steps is not None:
             return int(self.warmup_steps)
         default = min(DEFAULT_WARMUP_STEPS, total_timesteps // 10) if total_timesteps > 0 else DEFAULT_WARMUP_STEPS

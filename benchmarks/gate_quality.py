@@ -18,6 +18,20 @@ VecSimpleSpread (``--worlds x 25`` states, seeded the same at every checkpoint) 
 It prints, per checkpoint and ensemble, the ROC-AUC of the uncertainty for ``differs``, for
 ``regret > 0`` and for the top quartile of regret (a random gate scores 0.5), and the Spearman
 correlation of uncertainty and regret. ``--json`` writes the table.
+
+``--task lbf`` scores checkpoints of the LBF expert arm instead (issue 20, part 2; on
+simple_spread A* beats the learner almost everywhere, so the answer says little), with the
+helper ``benchmarks/lbf_gate.py``: the label is the regret of handing ``--expert-steps`` steps
+to :class:`~sb3_qmix.planners.LbfPlanner` from an exact copy of the env, and the signals are the
+ensemble std, the max per-agent std, grid-cell novelty counted on the checkpoint's replay buffer,
+and a learned expert-advantage model (held-out folds). Train the learners, then score them::
+
+    sb3-qmix benchmark benchmarks/configs/lbf_gate_suite.yaml --seeds 1 --total-timesteps 150000 --runs-dir runs/lbf_gate
+    python benchmarks/gate_quality.py --task lbf --episodes 100 --json runs/lbf_gate/gate_quality.json --models \\
+        runs/lbf_gate/lbf_qmix_expert/seed_0/checkpoints/step_150000 \\
+        runs/lbf_gate/lbf_qmix_expert_heads/seed_0/checkpoints/step_150000
+
+A ``--models`` entry is a checkpoint folder (``model.zip``, ``replay_buffer.pkl``) or a ``model.zip``.
 """
 
 from __future__ import annotations
@@ -26,26 +40,22 @@ import argparse
 import concurrent.futures
 import json
 import multiprocessing
+import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch as th
-from scipy.stats import rankdata, spearmanr
+from scipy.stats import spearmanr
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_qmix import QMIX
-from sb3_qmix.envs import VecSimpleSpread
-from sb3_qmix.planners import AStarPlanner
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))  # this checkout's sb3_qmix, and benchmarks/ for lbf_gate
 
-
-def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
-    """ROC-AUC by the rank-sum (Mann-Whitney U) identity, ties counted half; NaN if one class is empty."""
-    labels = labels.astype(bool)
-    n_pos, n_neg = int(labels.sum()), int((~labels).sum())
-    if n_pos == 0 or n_neg == 0:
-        return float("nan")
-    ranks = rankdata(scores)
-    return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+from sb3_qmix import QMIX  # noqa: E402
+from sb3_qmix.envs import VecSimpleSpread  # noqa: E402
+from sb3_qmix.expert.signals import roc_auc  # noqa: E402
+from sb3_qmix.planners import AStarPlanner  # noqa: E402
 
 
 def load_worlds(env: VecSimpleSpread, states: list[dict]) -> dict[str, np.ndarray]:
@@ -137,19 +147,59 @@ def run(args: argparse.Namespace, ensemble_type: str) -> list[dict]:
     return [dict(row, ensemble=ensemble_type) for row in callback.rows]
 
 
+def main_lbf(args: argparse.Namespace) -> None:
+    """``--task lbf``: score every signal on each checkpoint of ``--models`` (see the module docstring)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from lbf_gate import markdown, measure
+
+    th.set_num_threads(1)
+    if not args.models:
+        raise SystemExit("--task lbf needs --models: checkpoint folders or model.zip files of the LBF expert arm.")
+    results = []
+    for entry in args.models:
+        path = Path(entry)
+        if path.is_dir():
+            model_path, buffer_path = path / "model.zip", path / "replay_buffer.pkl"
+        else:
+            model_path, buffer_path = path, path.with_name("replay_buffer.pkl")
+        if not model_path.is_file():
+            raise SystemExit(f"{model_path} does not exist. Fix: pass a checkpoint folder (step_<n>/) or a model.zip.")
+        result = measure(
+            model_path,
+            buffer_path if buffer_path.is_file() else None,
+            episodes=args.episodes,
+            expert_steps=args.expert_steps,
+            seed=args.eval_seed,
+        )
+        results.append(result)
+        print(markdown(result) + f"\n({result['seconds']:.0f} s)\n", flush=True)
+        if args.json:
+            with open(args.json, "w") as f:
+                json.dump(results, f, indent=1)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="simple_spread", choices=["simple_spread", "lbf"])
+    parser.add_argument("--models", nargs="*", default=[], help="lbf: checkpoint folders or model.zip files")
+    parser.add_argument("--episodes", type=int, default=100, help="lbf: greedy episodes per model")
+    parser.add_argument("--eval-seed", type=int, default=50_000, help="lbf: seed of the first greedy episode")
     parser.add_argument("--policy", default="MlpPolicy")
     parser.add_argument("--checkpoints", type=int, nargs="+", default=[20_000, 50_000, 100_000, 200_000])
     parser.add_argument("--ensembles", nargs="+", default=["mixers", "heads"], choices=["mixers", "heads"])
     parser.add_argument("--ensemble-size", type=int, default=5)
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--worlds", type=int, default=100, help="greedy episodes per checkpoint (x 25 states)")
-    parser.add_argument("--expert-steps", type=int, default=5, help="steps A* drives in the regret rollouts")
+    parser.add_argument(
+        "--expert-steps", type=int, default=5, help="steps the expert (A*, LbfPlanner) drives in the regret rollouts"
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--workers", type=int, default=2, help="one process per ensemble type, at most this many")
     parser.add_argument("--json", default=None, help="write the rows here")
     args = parser.parse_args()
+    if args.task == "lbf":
+        main_lbf(args)
+        return
     ctx = multiprocessing.get_context("spawn")
     with concurrent.futures.ProcessPoolExecutor(min(args.workers, len(args.ensembles)), mp_context=ctx) as pool:
         rows = [row for rows in pool.map(run, [args] * len(args.ensembles), args.ensembles) for row in rows]

@@ -31,7 +31,9 @@ and a learned expert-advantage model (held-out folds). Train the learners, then 
         runs/lbf_gate/lbf_qmix_expert/seed_0/checkpoints/step_150000 \\
         runs/lbf_gate/lbf_qmix_expert_heads/seed_0/checkpoints/step_150000
 
-A ``--models`` entry is a checkpoint folder (``model.zip``, ``replay_buffer.pkl``) or a ``model.zip``.
+A ``--models`` entry is a checkpoint folder (``model.zip``, ``replay_buffer.pkl``) or a ``model.zip``
+(with a ``replay_buffer.pkl`` beside it for the novelty rows). ``--json`` also writes the per-state
+arrays of the ``i``-th model (regret, signals, features) to ``<json stem>.<i>.npz``.
 """
 
 from __future__ import annotations
@@ -171,11 +173,13 @@ def main_lbf(args: argparse.Namespace) -> None:
             expert_steps=args.expert_steps,
             seed=args.eval_seed,
         )
+        arrays = result.pop("arrays")
         results.append(result)
         print(markdown(result) + f"\n({result['seconds']:.0f} s)\n", flush=True)
         if args.json:
             with open(args.json, "w") as f:
                 json.dump(results, f, indent=1)
+            np.savez_compressed(Path(args.json).with_suffix(f".{len(results) - 1}.npz"), **arrays)
 
 
 def main() -> None:

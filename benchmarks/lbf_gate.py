@@ -28,6 +28,7 @@ from sb3_qmix.expert.regret import collect_greedy_states, regret_labels, stack
 from sb3_qmix.expert.signals import (
     ExpertAdvantageModel,
     GridNovelty,
+    greedy_value_and_gap,
     lbf_features,
     per_agent_std,
     roc_auc,
@@ -58,10 +59,18 @@ def buffer_states(path: Path) -> np.ndarray:
     return buffer.state[steps]
 
 
-def scores(signal: np.ndarray, positive: np.ndarray) -> dict[str, float]:
-    """AUC and top-5% / top-20% precision of one signal."""
+def scores(signal: np.ndarray, positive: np.ndarray, episode: np.ndarray, n_boot: int = 200, seed: int = 0) -> dict[str, Any]:
+    """AUC (with a 95% interval from resampling whole episodes) and top-5% / top-20% precision of one signal."""
+    rng = np.random.default_rng(seed)
+    episodes = np.unique(episode)
+    rows = [np.flatnonzero(episode == e) for e in episodes]
+    boot = []
+    for _ in range(n_boot):
+        idx = np.concatenate([rows[i] for i in rng.integers(0, len(rows), len(rows))])
+        boot.append(roc_auc(signal[idx], positive[idx]))
     return dict(
         auc=roc_auc(signal, positive),
+        auc_ci=[float(np.nanpercentile(boot, 2.5)), float(np.nanpercentile(boot, 97.5))],
         top5=top_precision(signal, positive, 0.05),
         top20=top_precision(signal, positive, 0.20),
     )
@@ -101,8 +110,9 @@ def measure(
     :param expert_steps: ``k``, steps the planner drives in the regret's expert arm.
     :param seed: seed of the first episode.
     :param ask_rate: share of states where the expert is asked, for the advantage model's training set.
-    :return: ``n_states``, ``base_rate``, ``return`` (greedy, over the episodes), ``replay_exact``,
-        and per signal its scores.
+    :return: ``n_states``, ``base_rate``, ``greedy_return`` (over the episodes), ``replay_exact``,
+        per signal its scores (``signals``), and the per-state arrays (``arrays``: regret, episode,
+        step, state, the advantage model's features and every signal).
     """
     start = time.perf_counter()
     model = QMIX.load(model_path, device="cpu")
@@ -136,8 +146,13 @@ def measure(
     }
     for name, mask in asked.items():
         signals[name] = cross_fit_advantage(features, positive, episode, mask, seed)
+    value, gap = greedy_value_and_gap(model, obs)
+    signals["reference: low learner value (-Q_tot at the greedy action)"] = -value
+    signals["reference: small action gap (-min over agents)"] = -gap
     signals["reference: share of the episode left"] = 1.0 - step / 50.0
-    rows = {name: dict(scores(s, positive), spearman=float(spearmanr(s, regret).statistic)) for name, s in signals.items()}
+    rows = {
+        name: dict(scores(s, positive, episode), spearman=float(spearmanr(s, regret).statistic)) for name, s in signals.items()
+    }
     return dict(
         model=str(model_path),
         ensemble_type=model.ensemble_type,
@@ -153,6 +168,7 @@ def measure(
         expert_steps=expert_steps,
         seconds=time.perf_counter() - start,
         signals=rows,
+        arrays=dict(regret=regret, episode=episode, step=step, state=obs["state"], features=features, **signals),
     )
 
 
@@ -164,10 +180,13 @@ def markdown(result: dict[str, Any]) -> str:
         f"{result['base_rate']:.1%} (< 0 in {result['frac_regret_neg']:.1%}), replay exact in "
         f"{result['replay_exact']:.1%}, k = {result['expert_steps']}",
         "",
-        "| signal | AUC regret>0 | top 5% precision | top 20% precision | Spearman(signal, regret) |",
+        "| signal | AUC regret>0 (95% CI, episodes resampled) | top 5% prec. | top 20% prec. | Spearman(signal, regret) |",
         "|---|---|---|---|---|",
     ]
     for name, r in result["signals"].items():
-        lines.append(f"| {name} | {r['auc']:.3f} | {r['top5']:.3f} | {r['top20']:.3f} | {r['spearman']:+.3f} |")
+        lo, hi = r["auc_ci"]
+        lines.append(
+            f"| {name} | {r['auc']:.3f} ({lo:.2f}-{hi:.2f}) | {r['top5']:.3f} | {r['top20']:.3f} | {r['spearman']:+.3f} |"
+        )
     lines.append(f"| random (base rate) | 0.500 | {result['base_rate']:.3f} | {result['base_rate']:.3f} | 0 |")
     return "\n".join(lines)

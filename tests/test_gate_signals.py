@@ -12,7 +12,15 @@ from gymnasium import spaces
 from sb3_qmix import QMIX
 from sb3_qmix.envs import make_ma_vec_env
 from sb3_qmix.expert.regret import collect_greedy_states, regret_labels, rollout_returns, stack
-from sb3_qmix.expert.signals import ExpertAdvantageModel, GridNovelty, per_agent_std, roc_auc, top_precision
+from sb3_qmix.expert.signals import (
+    ExpertAdvantageModel,
+    GridNovelty,
+    greedy_value_and_gap,
+    lbf_features,
+    per_agent_std,
+    roc_auc,
+    top_precision,
+)
 
 
 # ---------------------------------------------------------------- AUC and precision, by hand
@@ -167,6 +175,14 @@ def test_grid_novelty_counts() -> None:
         GridNovelty(2, "pixels")
 
 
+def test_lbf_features_hand_computed() -> None:
+    state = lbf_state([(1, 1), (3, 4)], [(4, 4), None])
+    # 20% of the episode left, 1 food; distances / (8 + 8): agent 0 -> 6, agent 1 -> 1, eaten slots -1;
+    # food 0 has agent 1 (level 1) next to it against its level 1: 0; the eaten slot: 0
+    expected = [0.2, 1, 6 / 16, -1, 1 / 16, -1, 0, 0]
+    np.testing.assert_allclose(lbf_features(state[None], np.array([40]), 2)[0], expected, rtol=1e-6)
+
+
 # ---------------------------------------------------------------- per-agent std and the advantage model
 def test_per_agent_std_shapes_and_errors() -> None:
     env = make_ma_vec_env("simple_spread_v3", n_envs=2, seed=0, env_kwargs=dict(N=2, max_cycles=10), vectorized=True)
@@ -175,6 +191,8 @@ def test_per_agent_std_shapes_and_errors() -> None:
         model = QMIX("MlpPolicy", env, ensemble_size=3, ensemble_type=ensemble_type, seed=0, policy_kwargs=dict(hidden_dim=16))
         value = per_agent_std(model, obs)
         assert value.shape == (2,) and np.all(value > 0)
+    q_tot, gap = greedy_value_and_gap(model, obs)
+    assert q_tot.shape == gap.shape == (2,) and np.all(gap >= 0)
     with pytest.raises(ValueError, match="ensemble_size"):
         per_agent_std(QMIX("MlpPolicy", env, seed=0, policy_kwargs=dict(hidden_dim=16)), obs)
 

@@ -6,6 +6,7 @@ ensemble std of ``Q_tot``) is the gate's signal today; ``benchmarks/gate_quality
 and the signals here against the regret of :mod:`sb3_qmix.expert.regret`:
 
 - :func:`per_agent_std`: the largest disagreement of the ensemble about one agent's share;
+- :func:`greedy_value_and_gap`: the learner's own value and action gap (references, no ensemble);
 - :class:`GridNovelty`: count-based novelty of the agents' and the food's grid cells (LBF);
 - :class:`ExpertAdvantageModel`: a classifier of "the expert beats the learner here", trained
   on the states where the expert was asked, labelled by the expert's own advantage there.
@@ -111,6 +112,29 @@ def per_agent_std(model: th.nn.Module, observation: dict[str, np.ndarray]) -> np
         return spread.amax(dim=-1).cpu().numpy() * model._q_unit()
 
 
+def greedy_value_and_gap(model: th.nn.Module, observation: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """The learner's own view of a state: its team value and its smallest action gap.
+
+    :param model: a :class:`~sb3_qmix.QMIX` with a feed-forward policy.
+    :param observation: the adapter's Dict observation, batched ``(n_envs, ...)``.
+    :return: ``Q_tot`` of the main mixer at the greedy joint action (env reward units) and the
+        smallest over agents of the gap between its best and second-best available utility
+        (``inf`` for an agent with one action), both ``(n_envs,)``.
+    """
+    from sb3_qmix.qmix.policies import MASKED_Q
+
+    obs, mask = model._obs_tensors(observation)
+    state = th.as_tensor(np.asarray(observation["state"], dtype=np.float32), device=model.device)
+    with th.no_grad():
+        _, _, q, _ = model.policy.act_with_features(obs, mask, model._hidden_from(None, obs.shape[0]))
+        masked = q.masked_fill(~mask, MASKED_Q)
+        top2 = masked.topk(2, dim=-1).values  # (B, N, 2)
+        value = model.policy.mixer(top2[..., 0], state)
+        gap = th.where(top2[..., 1] <= MASKED_Q / 2, th.full_like(top2[..., 0], float("inf")), top2[..., 0] - top2[..., 1])
+        unit = model._q_unit()
+        return value.cpu().numpy() * unit, gap.amin(dim=-1).cpu().numpy() * unit
+
+
 def lbf_cells(state: np.ndarray, n_agents: int) -> tuple[tuple[tuple[int, int], ...], tuple[tuple[int, int], ...]]:
     """The agents' cells (env order) and the remaining food's cells (sorted) of one LBF global state."""
     _, _, foods, players = lbf_layout(state, n_agents)
@@ -175,7 +199,9 @@ def lbf_features(states: np.ndarray, steps: np.ndarray, n_agents: int, max_steps
 
     Per state: the share of the episode left, the number of foods left, and per (agent, food slot)
     the Manhattan distance (scaled by the grid's size; -1 for eaten food), and per food the sum of
-    the agents' levels within distance 1 against the food's level; then the raw state vector.
+    the agents' levels within distance 1 against the food's level. Relations only, not the cells:
+    with the raw state vector among the inputs the model learnt the episodes it was trained on (on
+    LBF 8x8 at 150k steps: train AUC 1.0, held-out AUC 0.48-0.64 against 0.86-0.89 without).
 
     :param states: ``(n, state_dim)`` LBF global states.
     :param steps: ``(n,)`` steps already taken in the episode.
@@ -191,7 +217,7 @@ def lbf_features(states: np.ndarray, steps: np.ndarray, n_agents: int, max_steps
         dist = np.where(alive[None], dist, -1.0)
         near = (np.abs(players[:, None, :2] - foods[None, :, :2]).sum(-1) <= 1) & alive[None]
         loadable = (players[:, 2:3] * near).sum(0) - foods[:, 2]  # (F,) levels around minus food level
-        rows.append(np.concatenate([[1.0 - t / max_steps, alive.sum()], dist.ravel(), loadable, state]))
+        rows.append(np.concatenate([[1.0 - t / max_steps, alive.sum()], dist.ravel(), loadable]))
     return np.asarray(rows, dtype=np.float32)
 
 
@@ -209,7 +235,7 @@ class ExpertAdvantageModel:
     :param seed: seed of the initialisation.
     """
 
-    def __init__(self, hidden: int = 64, epochs: int = 300, weight_decay: float = 1e-2, seed: int = 0) -> None:
+    def __init__(self, hidden: int = 32, epochs: int = 200, weight_decay: float = 0.1, seed: int = 0) -> None:
         self.hidden, self.epochs, self.weight_decay, self.seed = hidden, epochs, weight_decay, seed
         self.net: th.nn.Module | None = None
         self._mean: np.ndarray | None = None

@@ -32,6 +32,7 @@ from sb3_qmix.expert.signals import (
     lbf_features,
     per_agent_std,
     roc_auc,
+    stratified_auc,
     top_precision,
 )
 from sb3_qmix.planners import LbfPlanner
@@ -59,8 +60,10 @@ def buffer_states(path: Path) -> np.ndarray:
     return buffer.state[steps]
 
 
-def scores(signal: np.ndarray, positive: np.ndarray, episode: np.ndarray, n_boot: int = 200, seed: int = 0) -> dict[str, Any]:
-    """AUC (with a 95% interval from resampling whole episodes) and top-5% / top-20% precision of one signal."""
+def scores(
+    signal: np.ndarray, positive: np.ndarray, episode: np.ndarray, step: np.ndarray, n_boot: int = 200, seed: int = 0
+) -> dict[str, Any]:
+    """AUC (95% interval: episodes resampled), AUC within 10-step stages of the episode, top-5% / top-20% precision."""
     rng = np.random.default_rng(seed)
     episodes = np.unique(episode)
     rows = [np.flatnonzero(episode == e) for e in episodes]
@@ -70,6 +73,7 @@ def scores(signal: np.ndarray, positive: np.ndarray, episode: np.ndarray, n_boot
         boot.append(roc_auc(signal[idx], positive[idx]))
     return dict(
         auc=roc_auc(signal, positive),
+        auc_same_stage=stratified_auc(signal, positive, step // 10),
         auc_ci=[float(np.nanpercentile(boot, 2.5)), float(np.nanpercentile(boot, 97.5))],
         top5=top_precision(signal, positive, 0.05),
         top20=top_precision(signal, positive, 0.20),
@@ -149,9 +153,10 @@ def measure(
     value, gap = greedy_value_and_gap(model, obs)
     signals["reference: low learner value (-Q_tot at the greedy action)"] = -value
     signals["reference: small action gap (-min over agents)"] = -gap
-    signals["reference: share of the episode left"] = 1.0 - step / 50.0
+    signals["reference: steps taken in the episode"] = step.astype(np.float64)
     rows = {
-        name: dict(scores(s, positive, episode), spearman=float(spearmanr(s, regret).statistic)) for name, s in signals.items()
+        name: dict(scores(s, positive, episode, step), spearman=float(spearmanr(s, regret).statistic))
+        for name, s in signals.items()
     }
     return dict(
         model=str(model_path),
@@ -180,13 +185,13 @@ def markdown(result: dict[str, Any]) -> str:
         f"{result['base_rate']:.1%} (< 0 in {result['frac_regret_neg']:.1%}), replay exact in "
         f"{result['replay_exact']:.1%}, k = {result['expert_steps']}",
         "",
-        "| signal | AUC regret>0 (95% CI, episodes resampled) | top 5% prec. | top 20% prec. | Spearman(signal, regret) |",
+        "| signal | AUC regret>0 (95% CI, episodes resampled) | AUC, same 10-step stage | top 5% prec. | top 20% prec. |",
         "|---|---|---|---|---|",
     ]
     for name, r in result["signals"].items():
         lo, hi = r["auc_ci"]
         lines.append(
-            f"| {name} | {r['auc']:.3f} ({lo:.2f}-{hi:.2f}) | {r['top5']:.3f} | {r['top20']:.3f} | {r['spearman']:+.3f} |"
+            f"| {name} | {r['auc']:.3f} ({lo:.2f}-{hi:.2f}) | {r['auc_same_stage']:.3f} | {r['top5']:.3f} | {r['top20']:.3f} |"
         )
-    lines.append(f"| random (base rate) | 0.500 | {result['base_rate']:.3f} | {result['base_rate']:.3f} | 0 |")
+    lines.append(f"| random (base rate) | 0.500 | 0.500 | {result['base_rate']:.3f} | {result['base_rate']:.3f} |")
     return "\n".join(lines)

@@ -19,6 +19,7 @@ from sb3_qmix.expert.signals import (
     lbf_features,
     per_agent_std,
     roc_auc,
+    stratified_auc,
     top_precision,
 )
 
@@ -32,6 +33,19 @@ def test_roc_auc_hand_computed() -> None:
     assert roc_auc(np.array([3.0, 2.0, 1.0]), np.array([1, 1, 0])) == 1.0
     assert roc_auc(np.array([3.0, 2.0, 1.0]), np.array([0, 0, 1])) == 0.0
     assert np.isnan(roc_auc(np.array([1.0, 2.0]), np.array([1, 1])))
+
+
+def test_stratified_auc_compares_within_strata() -> None:
+    # the score is the stratum itself: perfect overall, uninformative within each stratum
+    scores = np.array([0.0, 0.0, 1.0, 1.0])
+    labels = np.array([0, 1, 0, 1])
+    assert stratified_auc(scores, labels, np.array([0, 0, 1, 1])) == pytest.approx(0.5)
+    # stratum 0: 1 pair, right (AUC 1); stratum 1: 2x1 pairs, one right one wrong (AUC 0.5) -> (1 + 1) / 3
+    scores = np.array([0.0, 1.0, 0.45, 0.5, 0.4])
+    labels = np.array([0, 1, 0, 1, 1])
+    strata = np.array([0, 0, 1, 1, 1])
+    assert roc_auc(scores[2:], labels[2:]) == pytest.approx(0.5)
+    assert stratified_auc(scores, labels, strata) == pytest.approx(2 / 3)
 
 
 def test_top_precision_hand_computed() -> None:

@@ -11,7 +11,7 @@ and the signals here against the regret of :mod:`sb3_qmix.expert.regret`:
 - :class:`ExpertAdvantageModel`: a classifier of "the expert beats the learner here", trained
   on the states where the expert was asked, labelled by the expert's own advantage there.
 
-:func:`roc_auc` and :func:`top_precision` score a signal against binary labels.
+:func:`roc_auc`, :func:`stratified_auc` and :func:`top_precision` score a signal against binary labels.
 """
 
 from __future__ import annotations
@@ -41,6 +41,27 @@ def roc_auc(scores: np.ndarray, labels: np.ndarray) -> float:
         return float("nan")
     ranks = rankdata(scores)
     return float((ranks[labels].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * n_neg))
+
+
+def stratified_auc(scores: np.ndarray, labels: np.ndarray, strata: np.ndarray) -> float:
+    """ROC-AUC over the (positive, negative) pairs of the same stratum only (e.g. the same stage of an episode).
+
+    A signal that only tells early states from late ones scores 0.5 here when the strata are stages.
+
+    :param scores: ``(n,)`` signal values.
+    :param labels: ``(n,)`` binary labels.
+    :param strata: ``(n,)`` stratum of each state.
+    :return: the pair-weighted mean of the strata's AUCs (NaN when no stratum has both classes).
+    """
+    labels, strata = np.asarray(labels).reshape(-1).astype(bool), np.asarray(strata).reshape(-1)
+    total, pairs = 0.0, 0
+    for s in np.unique(strata):
+        m = strata == s
+        n = int(labels[m].sum()) * int((~labels[m]).sum())
+        if n:
+            total += roc_auc(np.asarray(scores).reshape(-1)[m], labels[m]) * n
+            pairs += n
+    return total / pairs if pairs else float("nan")
 
 
 def top_precision(scores: np.ndarray, labels: np.ndarray, fraction: float) -> float:

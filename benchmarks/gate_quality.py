@@ -28,10 +28,11 @@ and a learned expert-advantage model (held-out folds). Train the learners, then 
 
     sb3-qmix benchmark benchmarks/configs/lbf_gate_suite.yaml --seeds 1 --total-timesteps 150000 --runs-dir runs/lbf_gate
     python benchmarks/gate_quality.py --task lbf --episodes 100 --json runs/lbf_gate/gate_quality.json --models \\
-        runs/lbf_gate/lbf_qmix_expert/seed_0/checkpoints/step_150000 \\
-        runs/lbf_gate/lbf_qmix_expert_heads/seed_0/checkpoints/step_150000
+        runs/ckpt/lbf_qmix_expert/step_000000125000 runs/ckpt/lbf_qmix_expert_heads/step_000000125002
 
-A ``--models`` entry is a checkpoint folder (``model.zip``, ``replay_buffer.pkl``) or a ``model.zip``
+(The runner keeps only a run's latest checkpoint and removes it when the run ends: copy the
+``checkpoints/step_<n>/`` folders aside while it trains, as ``runs/ckpt/`` above.) A ``--models``
+entry is a checkpoint folder (``model.zip``, ``replay_buffer.pkl``) or a ``model.zip``
 (with a ``replay_buffer.pkl`` beside it for the novelty rows). ``--json`` also writes the per-state
 arrays of the ``i``-th model (regret, signals, features) to ``<json stem>.<i>.npz``.
 """

@@ -16,16 +16,41 @@ from __future__ import annotations
 
 import re
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-from sb3_qmix.planners.prompts import AnswerParseError, Prompt
+from sb3_qmix.planners.prompts import AnswerParseError, Prompt, parse_labelled_answer
 from sb3_qmix.planners.tasks import WorldView
 
 _LINE = re.compile(r"agent\s*(\d+)\s*[:=]\s*(?:landmark\s*)?(-?\d+)", re.IGNORECASE)
-_FENCE = re.compile(r"^```[a-zA-Z]*\s*|\s*```$")
+
+
+def observation_array(obs: Any) -> np.ndarray:
+    """Per-agent observations as an allocation query takes them.
+
+    :param obs: an array of shape (n_envs, n_agents, obs_dim) or (n_agents, obs_dim), or the
+        Dict observation a planner's ``predict`` takes (its ``"obs"`` entry is used)
+    :return: the observations, shape (n_envs, n_agents, obs_dim)
+    :raises TypeError: for a Dict without ``"obs"`` or values that are not numbers
+    :raises ValueError: for another number of dimensions
+    """
+    if isinstance(obs, Mapping):
+        if "obs" not in obs:
+            raise TypeError(f"A Dict observation needs an 'obs' entry (as predict takes it); got the keys {sorted(obs)}.")
+        obs = obs["obs"]
+    array = np.asarray(obs)
+    if not np.issubdtype(array.dtype, np.number):
+        raise TypeError(
+            f"allocate takes per-agent observations as numbers, got an array of {array.dtype}. Fix: pass obs['obs'] or "
+            "the Dict observation itself."
+        )
+    array = array[None] if array.ndim == 2 else array
+    if array.ndim != 3:
+        raise ValueError(f"allocate takes observations of shape (n_envs, n_agents, obs_dim), got shape {array.shape}.")
+    return array
 
 
 def check_allocation(allocation: Sequence[int] | np.ndarray, n_landmarks: int, text: str = "") -> np.ndarray:
@@ -215,34 +240,7 @@ class AllocationPrompt:
         :raises AnswerParseError: for a malformed answer, a landmark that does not exist, or
             one landmark given to two agents while there are enough landmarks
         """
-        import json
-
-        body = _FENCE.sub("", text.strip()).strip()
-        if body[:1] in "[{":
-            try:
-                value = json.loads(body)
-            except json.JSONDecodeError as err:
-                raise AnswerParseError(f"answer looks like JSON but is not ({err.msg}): {text!r}") from None
-            if isinstance(value, dict):
-                value = value.get("landmarks")
-            if not (isinstance(value, list) and all(isinstance(a, int) and not isinstance(a, bool) for a in value)):
-                raise AnswerParseError(f"JSON answer must be a list of landmark numbers or {{'landmarks': [...]}}: {text!r}")
-            numbers = value
-        else:
-            found: dict[int, int] = {}
-            for line in filter(None, (ln.strip() for ln in body.splitlines())):
-                match = _LINE.fullmatch(line)
-                if match is None:
-                    raise AnswerParseError(f"answer line {line!r} is not of the form 'agent i: landmark' (answer {text!r})")
-                agent = int(match.group(1))
-                if agent in found:
-                    raise AnswerParseError(f"agent {agent} appears twice in the answer {text!r}")
-                found[agent] = int(match.group(2))
-            if sorted(found) != list(range(1, n_agents + 1)):
-                raise AnswerParseError(f"answer must give agents 1..{n_agents} exactly once, got {sorted(found)} in {text!r}")
-            numbers = [found[i + 1] for i in range(n_agents)]
-        if len(numbers) != n_agents:
-            raise AnswerParseError(f"answer has {len(numbers)} landmarks for {n_agents} agents: {text!r}")
+        numbers = parse_labelled_answer(text, n_agents, _LINE, "landmarks", "landmark")
         return check_allocation(np.asarray(numbers, dtype=np.int64) - 1, n_landmarks, text)
 
 

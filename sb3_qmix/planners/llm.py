@@ -29,7 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from sb3_qmix.planners.allocation import AllocationExecutor, AllocationPrompt, check_allocation, decode_allocation
+from sb3_qmix.planners.allocation import AllocationExecutor, AllocationPrompt, decode_allocation, observation_array
 from sb3_qmix.planners.answer_cache import AnswerCache, cache_key
 from sb3_qmix.planners.base import BasePlanner
 from sb3_qmix.planners.llm_loading import (  # noqa: F401  (re-exported: the public names of sb3_qmix.planners.llm)
@@ -68,6 +68,8 @@ if TYPE_CHECKING:
 
 #: the planner modes: the paper's per-step actions, or task allocation executed by A*
 MODES = ("actions", "allocate")
+#: the inference backends (``"auto"`` picks one, see :func:`choose_backend`)
+BACKENDS = ("auto", "torch", "llama.cpp")
 _read_planner_config = read_planner_config  # the former private name
 
 
@@ -109,13 +111,110 @@ def check_adapter_record(recorded: Mapping[str, Any], mode: str, prompt: Any, ad
 
 
 def _adapter_identity(adapter: str | os.PathLike | None) -> str | None:
-    """A digest of an adapter's weights, so a retrained adapter in the same folder misses the cache."""
+    """A digest of an adapter's weights and ``adapter_config.json``, so a retrained or rescaled adapter misses the cache."""
     if adapter is None:
         return None
     digest = hashlib.sha256()
-    for path in sorted(Path(adapter).glob("adapter_model.*")):
-        digest.update(path.read_bytes())
+    for path in sorted(Path(adapter).glob("adapter_model.*")) + [Path(adapter) / "adapter_config.json"]:
+        if path.is_file():
+            digest.update(path.name.encode() + path.read_bytes())
     return digest.hexdigest()
+
+
+def _files_identity(path: Path) -> list[Any]:
+    """Name, size and modification time of a weights file, or of every weights file in a folder."""
+    if path.is_file():
+        files = [path]
+    else:
+        files = sorted(p for p in path.glob("*") if p.suffix in (".safetensors", ".bin", ".gguf", ".pt", ".json"))
+    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in files if p.is_file()]
+
+
+def model_identity(model: Any, resolved: str | os.PathLike | None = None) -> list[Any]:
+    """What identifies a base model's weights in the answer cache's key (not only its name).
+
+    :param model: what ``model=`` was given: None (the default model), a name, a path, or a
+        ready model
+    :param resolved: the file or folder the weights were loaded from, when known
+    :return: the default model's GGUF checksum; else the weights files' names, sizes and
+        modification times; for a ready model a fingerprint of its parameters (shapes and a
+        strided sample of their values)
+    """
+    if model is None or model == DEFAULT_MODEL:
+        from sb3_qmix.planners.llm_loading import _gguf_package
+
+        return [DEFAULT_MODEL, _gguf_package().EXPECTED_SHA256]
+    if isinstance(model, (str, os.PathLike)):
+        path = Path(resolved if resolved is not None else model).expanduser()
+        return [str(model), _files_identity(path) if path.exists() else None]
+    digest = hashlib.sha256()
+    for name, param in model.state_dict().items():
+        flat = param.detach().reshape(-1)
+        sample = flat[:: max(1, flat.numel() // 64)][:64].float().cpu().numpy()
+        digest.update(name.encode() + str(tuple(param.shape)).encode() + sample.tobytes())
+    return [type(model).__name__, digest.hexdigest()]
+
+
+def _gguf_of(model: Any, adapter: str | os.PathLike | None, model_cache: str | os.PathLike | None) -> Path | None:
+    """The GGUF file ``model`` (and an adapter's recorded base model) stand for, or None (hub id, folder, ready model)."""
+    if model is None and adapter is not None:
+        model = read_planner_config(adapter).get("base_model") or DEFAULT_MODEL
+    if model is None or model == DEFAULT_MODEL:
+        return default_gguf_path(model_cache)
+    if isinstance(model, (str, os.PathLike)) and str(model).lower().endswith(".gguf") and Path(model).expanduser().is_file():
+        return Path(model).expanduser()
+    return None
+
+
+def choose_backend(backend: str, model: Any, adapter: Any, device: str | None, load_in_8bit: bool, gguf: Path | None) -> str:
+    """The backend a planner runs on.
+
+    :param backend: ``"torch"``, ``"llama.cpp"`` or ``"auto"``: llama.cpp when llama-cpp-python
+        is installed, the model is a GGUF file (the default model is) and it runs on the CPU
+        (``device`` None without CUDA, or ``"cpu"``) without 8-bit loading; torch otherwise
+        (hub models, folders, ready models, GPUs, training)
+    :param model: the ``model=`` argument (for the messages)
+    :param adapter: the adapter folder, or None
+    :param device: the ``device=`` argument
+    :param load_in_8bit: the ``load_in_8bit=`` argument
+    :param gguf: the GGUF file of the model, or None when it is not one
+    :return: ``"torch"`` or ``"llama.cpp"``
+    :raises ValueError: for an unknown backend, or llama.cpp asked for a model or setting it cannot run
+    :raises ImportError: llama.cpp asked for and not installed (naming the extra)
+    """
+    from sb3_qmix.planners.llm_llamacpp import llama_cpp_available, require_llama_cpp
+
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    on_cpu = device == "cpu" or device is None and not _cuda_available()
+    if backend == "auto":
+        return "llama.cpp" if gguf is not None and on_cpu and not load_in_8bit and llama_cpp_available() else "torch"
+    if backend == "torch":
+        return "torch"
+    if gguf is None:
+        raise ValueError(
+            f"backend='llama.cpp' runs GGUF files; model={model!r} is not one (a hub id, folder or ready model). "
+            "Fix: model='path/to/model.gguf' (or None for the default model), or backend='torch'."
+        )
+    if load_in_8bit or not on_cpu:
+        raise ValueError(
+            "backend='llama.cpp' runs on the CPU with the GGUF file's own quantisation; load_in_8bit and CUDA devices "
+            "are the torch backend's. Fix: backend='torch', or device='cpu' without load_in_8bit."
+        )
+    require_llama_cpp()
+    return "llama.cpp"
+
+
+def _llama_cpp_installed() -> bool:
+    from sb3_qmix.planners.llm_llamacpp import llama_cpp_available
+
+    return llama_cpp_available()
+
+
+def _cuda_available() -> bool:
+    import torch
+
+    return torch.cuda.is_available()
 
 
 class LLMPlanner(BasePlanner):
@@ -168,6 +267,15 @@ class LLMPlanner(BasePlanner):
     :param trust_remote_code: forwarded to ``from_pretrained``
     :param model_cache: cache folder of the converted default model
     :param progress: show progress while converting the default model
+    :param backend: ``"torch"`` (transformers; hub models, folders, ready models, GPUs and
+        fine-tuning), ``"llama.cpp"`` (llama-cpp-python on the GGUF file itself: the default
+        model, or ``model="path/to/model.gguf"``; CPU only, the file's own quantisation, an
+        adapter applied as a GGUF LoRA) or ``"auto"``: llama.cpp when it is installed and the
+        model is a GGUF file run on the CPU, torch otherwise (see :func:`choose_backend`). Both
+        score the same prompts and label tokens the same way
+    :param n_threads: llama.cpp backend: CPU threads of one query (default 1); the torch
+        backend uses ``torch.set_num_threads``
+    :param llama_n_ctx: llama.cpp backend: KV cache cells (prefix plus one decode's tokens)
     """
 
     def __init__(
@@ -193,6 +301,9 @@ class LLMPlanner(BasePlanner):
         trust_remote_code: bool = False,
         model_cache: str | os.PathLike | None = None,
         progress: bool = True,
+        backend: str = "auto",
+        n_threads: int | None = None,
+        llama_n_ctx: int = 4096,
     ) -> None:
         super().__init__(task)
         import torch
@@ -214,18 +325,40 @@ class LLMPlanner(BasePlanner):
         if decoding not in ("sequential", "joint"):
             raise ValueError(f"decoding must be 'sequential' or 'joint', got {decoding!r}")
         self.mode, self.prompt, self.decoding = mode, prompt, decoding
-        self.model, self.tokenizer, self.model_name = load_causal_lm(
-            model,
-            tokenizer,
-            adapter=adapter,
-            device=device,
-            dtype=dtype,
-            load_in_8bit=load_in_8bit,
-            local_files_only=local_files_only,
-            trust_remote_code=trust_remote_code,
-            cache=model_cache,
-            progress=progress,
-        )
+        gguf = None
+        if backend == "llama.cpp" or backend == "auto" and _llama_cpp_installed():
+            gguf = _gguf_of(model, adapter, model_cache)
+        #: ``"torch"`` or ``"llama.cpp"``: what scores the prompts
+        self.backend = choose_backend(backend, model, adapter, device, load_in_8bit, gguf)
+        self._llama: Any = None
+        if self.backend == "llama.cpp":
+            assert gguf is not None
+            if tokenizer is not None:
+                raise ValueError("backend='llama.cpp' uses the GGUF file's own tokenizer; leave tokenizer=None.")
+            from sb3_qmix.planners.llm_llamacpp import LlamaCppScorer
+            from sb3_qmix.planners.llm_lora_gguf import cached_lora_gguf
+
+            lora = cached_lora_gguf(adapter, gguf, model_cache) if adapter is not None else None
+            self._llama = LlamaCppScorer(gguf, lora, n_threads=n_threads or 1, n_ctx=llama_n_ctx)
+            base = model if model is not None else (read_planner_config(adapter).get("base_model") if adapter else None)
+            self.model, self.tokenizer = None, self._llama.tokenizer
+            self.model_name = DEFAULT_MODEL if base in (None, DEFAULT_MODEL) else str(base)
+            identity = model_identity(None if self.model_name == DEFAULT_MODEL else self.model_name, gguf)
+        else:
+            self.model, self.tokenizer, self.model_name = load_causal_lm(
+                model,
+                tokenizer,
+                adapter=adapter,
+                device=device,
+                dtype=dtype,
+                load_in_8bit=load_in_8bit,
+                local_files_only=local_files_only,
+                trust_remote_code=trust_remote_code,
+                cache=model_cache,
+                progress=progress,
+            )
+            named = model if model is not None or adapter is None else read_planner_config(adapter).get("base_model")
+            identity = model_identity(self.model if not isinstance(named, (str, os.PathLike, type(None))) else named)
         trained_template = recorded.get("chat_template")
         if chat_template is None and trained_template is not None:
             chat_template = ConversationTemplate(**trained_template)
@@ -244,15 +377,21 @@ class LLMPlanner(BasePlanner):
             self.generator.seed()  # its own entropy; the global torch RNG is left alone
         else:
             self.generator.manual_seed(seed)
-        self.device = next(self.model.parameters()).device
-        self.dtype = next(self.model.parameters()).dtype
         pad = self.tokenizer.pad_token_id
         self.pad_id = int(pad if pad is not None else (self.tokenizer.eos_token_id or 0))
-        config = self.model.config.get_text_config() if hasattr(self.model.config, "get_text_config") else self.model.config
-        layer_types = set(getattr(config, "layer_types", None) or [])
-        self._sliding_window = getattr(config, "sliding_window", None) if "sliding_attention" in layer_types else None
-        # a dict of masks per layer type is what Gemma 3's decoder takes; other layer kinds are refused
-        self._mask_per_layer_type = layer_types <= {"sliding_attention", "full_attention"}
+        if self.model is None:  # llama.cpp: the GGUF file's own weights; sliding attention is llama.cpp's
+            self.device, self.dtype = torch.device("cpu"), None
+            self._sliding_window, self._mask_per_layer_type = None, True
+        else:
+            self.device = next(self.model.parameters()).device
+            self.dtype = next(self.model.parameters()).dtype
+            config = (
+                self.model.config.get_text_config() if hasattr(self.model.config, "get_text_config") else self.model.config
+            )
+            layer_types = set(getattr(config, "layer_types", None) or [])
+            self._sliding_window = getattr(config, "sliding_window", None) if "sliding_attention" in layer_types else None
+            # a dict of masks per layer type is what Gemma 3's decoder takes; other layer kinds are refused
+            self._mask_per_layer_type = layer_types <= {"sliding_attention", "full_attention"}
         self._adds_bos = self._detect_bos()
         self._prefix_cache: dict[tuple[int, ...], Any] = {}
         self._cues: dict[int, list[list[int]]] = {}
@@ -260,12 +399,15 @@ class LLMPlanner(BasePlanner):
         self._deterministic = True
         self.allocator = AllocationExecutor(self.task, allocate_every) if mode == "allocate" else None
         self.answer_cache = AnswerCache(cache) if cache is not None else None
-        self._cache_identity = [self.model_name, _adapter_identity(adapter), mode, type(prompt).__name__,
+        #: bumped by :meth:`reset_cache`: answers cached before it are not answers of the changed weights
+        self._weights_generation = 0
+        self._cache_identity = [self.model_name, identity, self.backend, str(self.dtype), bool(load_in_8bit),
+                                _adapter_identity(adapter), mode, type(prompt).__name__,
                                 prompt.version, prompt.config() if hasattr(prompt, "config") else vars(prompt),
                                 tuple(self.conversation), decoding]  # fmt: skip
         #: counters: ``queries`` (predict calls), ``answers`` (environments answered), ``decisions``
-        #: (agent actions or landmarks chosen), ``invalid`` (answers whose text did not parse back
-        #: to a valid answer; 0 by construction)
+        #: (agent actions or landmarks chosen), ``invalid`` (always 0: every answer is a valid
+        #: label by construction; kept for the interface servers share)
         self.stats = {"queries": 0, "answers": 0, "decisions": 0, "invalid": 0}
 
     @property
@@ -345,8 +487,17 @@ class LLMPlanner(BasePlanner):
     # -- scoring ------------------------------------------------------------------------------
 
     def reset_cache(self) -> None:
-        """Forget the cached instruction prefixes; call it after changing the model's weights in place."""
+        """Call it after changing the model's weights in place: forget what was computed with the old weights.
+
+        Clears the key/value caches of the instruction prefixes (both backends), and stops using
+        the answers cached so far: later answers are looked up and stored under new keys, so the
+        answer cache's file keeps its earlier answers (still right for the unchanged weights, in
+        another run) but this planner no longer returns them.
+        """
         self._prefix_cache.clear()
+        if self._llama is not None:
+            self._llama.reset()
+        self._weights_generation += 1
 
     def _prefix_cache_for(self, prefix: list[int], n_rows: int) -> Any:
         """A fresh copy of the prefix's key/value cache, expanded to ``n_rows`` rows."""
@@ -405,6 +556,10 @@ class LLMPlanner(BasePlanner):
         prefix = list(prefixes.pop())
         cues = self.cue_ids(n_agents)
         tokens = self.action_token_ids(n_agents, n_actions)
+        if self._llama is not None:
+            rows = [state for _, state in encoded] if self.use_prefix_cache else [prefix + state for _, state in encoded]
+            scores = self._llama.score(prefix if self.use_prefix_cache else [], rows, cues, tokens.tolist())
+            return torch.from_numpy(scores)
         # a prefix the sliding layers' cache would truncate is run with the rows instead
         cached = self.use_prefix_cache and 0 < len(prefix) < (self._sliding_window or 1 << 30)
         rows = [state if cached else prefix + state for _, state in encoded]
@@ -453,7 +608,7 @@ class LLMPlanner(BasePlanner):
         found: dict[int, list[int]] = {}
         for e, prompt in enumerate(prompts):
             extra = None if masks is None else np.asarray(masks[e], dtype=np.int8).tolist()
-            key = cache_key([*self._cache_identity, prompt.text, extra])
+            key = cache_key([*self._cache_identity, self._weights_generation or None, prompt.text, extra])
             keys.append(key)
             answer = self.answer_cache.get(key)
             if answer is not None:
@@ -521,17 +676,18 @@ class LLMPlanner(BasePlanner):
             return torch.multinomial(probs, 1, generator=self.generator).reshape(len(rows), n_agents).cpu().numpy()
 
         actions = self._answer(self.prompts_for(obs), n_agents, n_actions, action_mask, choose)
-        self._count(actions, action_mask)
+        self._count(actions)
         return actions
 
-    def allocate(self, obs: np.ndarray) -> np.ndarray:
+    def allocate(self, obs: np.ndarray | Mapping[str, np.ndarray]) -> np.ndarray:
         """The model's allocation of landmarks to agents (allocation mode), always valid.
 
-        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)
+        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim) or (n_agents,
+            obs_dim), or the Dict observation that :meth:`predict` takes
         :return: landmark index of each agent, shape (n_envs, n_agents); distinct landmarks
             while there are enough
         """
-        obs = np.asarray(obs)
+        obs = observation_array(obs)
         obs = obs[None] if obs.ndim == 2 else obs
         view = self.task.parse(obs)
         n_agents, n_landmarks = view.n_agents, view.landmark_pos.shape[1]
@@ -544,7 +700,7 @@ class LLMPlanner(BasePlanner):
             return decode_allocation(noisy, "sequential")
 
         allocation = self._answer(self.prompts_for(obs), n_agents, n_landmarks, None, choose)
-        self._count_allocation(allocation, n_landmarks)
+        self._count(allocation)
         return allocation
 
     def _gumbel(self, shape: tuple[int, ...]) -> np.ndarray:
@@ -567,32 +723,11 @@ class LLMPlanner(BasePlanner):
         lines = [self.tokenizer.decode(cue + [tokens[int(a)]]) for cue, a in zip(self.cue_ids(n_agents), actions, strict=True)]
         return "\n".join(line.strip() for line in lines)
 
-    def _count(self, actions: np.ndarray, action_mask: np.ndarray) -> None:
-        """Measure the invalid-output rate: decode the chosen tokens and parse them like a server's text."""
+    def _count(self, answers: np.ndarray) -> None:
+        """Count a query's answers (``stats``); they are valid by construction, so nothing is re-checked."""
         self.stats["queries"] += 1
-        self.stats["answers"] += len(actions)
-        self.stats["decisions"] += actions.size
-        for env in range(len(actions)):
-            try:
-                parsed = self.prompt.parse_answer(self.answer_text(actions[env]), actions.shape[1], action_mask[env])
-                valid = np.array_equal(parsed, actions[env])
-            except PlannerError:
-                valid = False
-            self.stats["invalid"] += 0 if valid else 1
-
-    def _count_allocation(self, allocation: np.ndarray, n_landmarks: int) -> None:
-        """As :meth:`_count` for allocations: the decoded text must parse back to a valid allocation."""
-        self.stats["queries"] += 1
-        self.stats["answers"] += len(allocation)
-        self.stats["decisions"] += allocation.size
-        for env in range(len(allocation)):
-            try:
-                check_allocation(allocation[env], n_landmarks)
-                text = self.prompt.format_answer(allocation[env])
-                valid = np.array_equal(self.prompt.parse_answer(text, allocation.shape[1], n_landmarks), allocation[env])
-            except PlannerError:
-                valid = False
-            self.stats["invalid"] += 0 if valid else 1
+        self.stats["answers"] += len(answers)
+        self.stats["decisions"] += answers.size
 
     @property
     def invalid_rate(self) -> float:
@@ -608,6 +743,11 @@ class LLMPlanner(BasePlanner):
         """
         import torch
 
+        if self.model is None:
+            raise NotImplementedError(
+                "generate (unconstrained text, for debugging) runs on the torch backend only. Fix: "
+                "LLMPlanner(..., backend='torch')."
+            )
         obs = np.asarray(observation["obs"])
         obs = obs[None] if obs.ndim == 2 else obs
         answers = []

@@ -167,6 +167,78 @@ def action_meanings(dynamics: PointMassDynamics) -> list[str]:
 
 _LINE = re.compile(r"agent\s*(\d+)\s*[:=]\s*(-?\d+)", re.IGNORECASE)
 _FENCE = re.compile(r"^```[a-zA-Z]*\s*|\s*```$")
+#: answers and numbers longer than this are refused before anything parses them
+_MAX_ANSWER_CHARS = 65536
+_MAX_DIGITS = 9
+
+
+def _number(digits: str, text: str) -> int:
+    """An answer's integer, refused when it cannot be an agent, action or landmark number."""
+    if len(digits.lstrip("-")) > _MAX_DIGITS:
+        raise AnswerParseError(f"answer number {digits[:20]}... has more than {_MAX_DIGITS} digits: {text[:200]!r}")
+    return int(digits)
+
+
+def parse_labelled_answer(
+    text: str, n_agents: int, line: re.Pattern[str] = _LINE, json_key: str = "actions", what: str = "action"
+) -> list[int]:
+    """Parse one number per agent from a model's answer text, strictly; both modes' parsers use it.
+
+    Accepted: one ``agent i: k`` line per agent (``line`` decides the exact form; each agent
+    once, nothing else), or a JSON list of ``n_agents`` integers or ``{json_key: [...]}``,
+    each optionally inside a Markdown code fence. Whatever else a server returns (an empty
+    answer, JSON that does not parse, numbers of any size, deep nesting, non-strings) is an
+    :class:`AnswerParseError`, never another exception.
+
+    :param text: the model's answer
+    :param n_agents: number of agents
+    :param line: the line pattern, with the agent number and the answer number as groups 1 and 2
+    :param json_key: the key of the list in a JSON object answer
+    :param what: what each number is (``"action"``, ``"landmark"``), for the messages
+    :return: one number per agent, as written (not yet checked against the task)
+    :raises AnswerParseError: naming what is wrong with the answer
+    """
+    if not isinstance(text, str):
+        raise AnswerParseError(f"answer must be text, got {type(text).__name__}")
+    if len(text) > _MAX_ANSWER_CHARS:
+        raise AnswerParseError(f"answer of {len(text)} characters is longer than any valid answer: {text[:200]!r}")
+    body = _FENCE.sub("", text.strip()).strip()
+    if not body:
+        raise AnswerParseError(f"answer is empty: {text!r}")
+    if body[0] in "[{":
+        try:
+            value = json.loads(body)
+        except json.JSONDecodeError as err:
+            raise AnswerParseError(f"answer looks like JSON but is not ({err.msg}): {text[:200]!r}") from None
+        except (ValueError, RecursionError) as err:  # e.g. an integer of more than 4,300 digits
+            raise AnswerParseError(f"answer is JSON that cannot be read ({err}): {text[:200]!r}") from None
+        if isinstance(value, dict):
+            value = value.get(json_key)
+        if not (isinstance(value, list) and all(isinstance(a, int) and not isinstance(a, bool) for a in value)):
+            raise AnswerParseError(f"JSON answer must be a list of {what} numbers or {{{json_key!r}: [...]}}: {text[:200]!r}")
+        for a in value:
+            _number(str(a), text)
+        numbers = list(value)
+    else:
+        found: dict[int, int] = {}
+        for row in filter(None, (ln.strip() for ln in body.splitlines())):
+            match = line.fullmatch(row)
+            if match is None:
+                raise AnswerParseError(
+                    f"answer line {row[:80]!r} is not of the form 'agent i: {what}' (answer {text[:200]!r})"
+                )
+            agent = _number(match.group(1), text)
+            if agent in found:
+                raise AnswerParseError(f"agent {agent} appears twice in the answer {text[:200]!r}")
+            found[agent] = _number(match.group(2), text)
+        if sorted(found) != list(range(1, n_agents + 1)):
+            raise AnswerParseError(
+                f"answer must give agents 1..{n_agents} exactly once, got agents {sorted(found)[:20]} in {text[:200]!r}"
+            )
+        numbers = [found[i + 1] for i in range(n_agents)]
+    if len(numbers) != n_agents:
+        raise AnswerParseError(f"answer has {len(numbers)} {what}s for {n_agents} agents: {text[:200]!r}")
+    return numbers
 
 
 class PlanningPrompt:
@@ -303,37 +375,10 @@ class PlanningPrompt:
         :param action_mask: available actions, shape (n_agents, n_actions); when given, every
             action must be available under it
         :return: actions, shape (n_agents,), int64
-        :raises AnswerParseError: naming what is wrong with the answer
+        :raises AnswerParseError: naming what is wrong with the answer (see
+            :func:`parse_labelled_answer`) or an action the mask forbids
         """
-        body = _FENCE.sub("", text.strip()).strip()
-        actions: list[int] | None = None
-        if body[:1] in "[{":
-            try:
-                value = json.loads(body)
-            except json.JSONDecodeError as err:
-                raise AnswerParseError(f"answer looks like JSON but is not ({err.msg}): {text!r}") from None
-            if isinstance(value, dict):
-                value = value.get("actions")
-            if not (isinstance(value, list) and all(isinstance(a, int) and not isinstance(a, bool) for a in value)):
-                raise AnswerParseError(f"JSON answer must be a list of integers or {{'actions': [...]}}, got {text!r}")
-            actions = value
-        else:
-            found: dict[int, int] = {}
-            for line in filter(None, (ln.strip() for ln in body.splitlines())):
-                match = _LINE.fullmatch(line)
-                if match is None:
-                    raise AnswerParseError(f"answer line {line!r} is not of the form 'agent i: action' (answer {text!r})")
-                agent = int(match.group(1))
-                if agent in found:
-                    raise AnswerParseError(f"agent {agent} appears twice in the answer {text!r}")
-                found[agent] = int(match.group(2))
-            if sorted(found) != list(range(1, n_agents + 1)):
-                raise AnswerParseError(
-                    f"answer must give agents 1..{n_agents} exactly once, got agents {sorted(found)} in {text!r}"
-                )
-            actions = [found[i + 1] for i in range(n_agents)]
-        if len(actions) != n_agents:
-            raise AnswerParseError(f"answer has {len(actions)} actions for {n_agents} agents: {text!r}")
+        actions = parse_labelled_answer(text, n_agents, _LINE, "actions", "action")
         result = np.asarray(actions, dtype=np.int64)
         if action_mask is not None:
             mask = np.asarray(action_mask).astype(bool)

@@ -24,7 +24,7 @@ from urllib.parse import urlsplit
 
 import numpy as np
 
-from sb3_qmix.planners.allocation import AllocationExecutor, AllocationPrompt
+from sb3_qmix.planners.allocation import AllocationExecutor, AllocationPrompt, observation_array
 from sb3_qmix.planners.base import BasePlanner
 from sb3_qmix.planners.prompts import AnswerParseError, PlannerError, PlanningPrompt
 from sb3_qmix.planners.tasks import TaskLike
@@ -269,13 +269,15 @@ class OpenAIPlanner(BasePlanner):
             return self.allocator.plan(obs, action_mask, lambda envs: self.allocate(obs[envs]))
         return self._ask_all(obs, action_mask)
 
-    def allocate(self, obs: np.ndarray) -> np.ndarray:
+    def allocate(self, obs: np.ndarray | Mapping[str, np.ndarray]) -> np.ndarray:
         """Ask the server for each environment's allocation (allocation mode).
 
-        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim)
+        :param obs: per-agent observations, shape (n_envs, n_agents, obs_dim) or (n_agents,
+            obs_dim), or the Dict observation that :meth:`predict` takes
         :return: landmark index (0-based) of each agent, shape (n_envs, n_agents)
         :raises PlannerError: when an environment's answer stays invalid or the server fails
         """
+        obs = observation_array(obs)
         view = self.task.parse(obs)
         return self._ask_all(obs, np.ones((view.n_envs, view.n_agents, view.landmark_pos.shape[1]), dtype=np.int8))
 

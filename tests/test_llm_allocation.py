@@ -104,10 +104,18 @@ def test_cached_rerun_asks_nothing_and_is_identical(tiny: tuple, tmp_path: Path,
     for a, b in zip(answers, again, strict=True):
         np.testing.assert_array_equal(a, b)
     assert rerun.cache_hits == 6 and rerun.cache_misses == 0
-    # another mode, prompt or model is another key
-    other = LLMPlanner(model, tokenizer, mode=mode, dtype="float32", cache=path, prompt=type(first.prompt)(scale=10))
-    other.predict(observations[0])
-    assert other.cache_misses == 2
+    # another mode, prompt or model is another key: each varied alone, each misses every answer
+    other_mode = "actions" if mode == "allocate" else "allocate"
+    other_model = tiny_random_llm(seed=1)[0]
+    for name, kwargs in [
+        ("prompt", {"prompt": type(first.prompt)(scale=10)}),
+        ("mode", {"mode": other_mode}),
+        ("model", {"model": other_model}),
+    ]:
+        settings = {"model": model, "tokenizer": tokenizer, "mode": mode, "dtype": "float32", "cache": path, **kwargs}
+        other = LLMPlanner(**settings)
+        other.predict(observations[0])
+        assert other.cache_hits == 0 and other.cache_misses == 2, f"another {name} must be another key"
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "header"])

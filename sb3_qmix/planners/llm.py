@@ -192,8 +192,9 @@ def choose_backend(backend: str, model: Any, adapter: Any, device: str | None, l
     if backend == "torch":
         return "torch"
     if gguf is None:
+        named = repr(str(model)) if isinstance(model, (str, os.PathLike)) else f"a ready {type(model).__name__}"
         raise ValueError(
-            f"backend='llama.cpp' runs GGUF files; model={model!r} is not one (a hub id, folder or ready model). "
+            f"backend='llama.cpp' runs GGUF files; model={named} is not one (a hub id, folder or ready model). "
             "Fix: model='path/to/model.gguf' (or None for the default model), or backend='torch'."
         )
     if load_in_8bit or not on_cpu:

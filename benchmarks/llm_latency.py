@@ -24,6 +24,17 @@ allocation mode's A* step that executes the allocation, in one table::
 
     nice -n 10 python benchmarks/llm_latency.py --sweep --threads 2 --queries 20
 
+With ``--backends``: the allocation query of both backends (``LLMPlanner(backend="torch")``,
+float32, and ``backend="llama.cpp"`` on the GGUF file itself) at N = 3 and 8 (``--sizes``), one
+thread, and on ``--agreement`` held-out states how often the two backends give the same
+allocation, and each one's agreement with the optimal allocation beside the rule "nearest free
+landmark"; ``--adapter DIR`` repeats the agreement for a fine-tuned adapter on both backends.
+Every figure is printed with its backend and the instruction set it ran with (torch's ATen
+capability, llama.cpp's build flags)::
+
+    ATEN_CPU_CAPABILITY=avx2 MKL_ENABLE_INSTRUCTIONS=AVX2 ONEDNN_MAX_CPU_ISA=AVX2 \
+        nice -n 10 python benchmarks/llm_latency.py --backends torch,llama.cpp --threads 1 --agreement 300
+
 Figures and the commands that produced them are in docs/results.md.
 """
 
@@ -34,6 +45,7 @@ import os
 import platform
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -88,7 +100,7 @@ def sweep(args: argparse.Namespace) -> None:
     print(f"# LLMPlanner query latency sweep, {args.queries} queries per row, torch threads={args.threads}")
     print(f"# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average {load[0]:.1f} at start")
     print(f"# command: python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
-    base = LLMPlanner(seed=args.seed, progress=False)
+    base = LLMPlanner(seed=args.seed, progress=False, backend="torch")
     rows = []
     for n in (int(x) for x in args.sweep_n.split(",")):
         batch = observations(n, args.warmup + args.queries, args.seed)
@@ -115,6 +127,147 @@ def sweep(args: argparse.Namespace) -> None:
         ms = f"{t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f}"
         print(f"{n:>2} {name:<20} {prefix_len:>6} {run:>5} {ms}")
     print("(prefix = cached instruction tokens, run = state + cue tokens run per query; CPU ms = process time)")
+    print(f"(backend torch: {cpu_label('torch')})")
+
+
+def cpu_label(backend: str) -> str:
+    """The instruction set a backend's figures stand for.
+
+    :param backend: ``"torch"`` or ``"llama.cpp"``
+    :return: e.g. ``"torch ATen AVX2, MKL AVX2, oneDNN AVX2"`` or ``"llama.cpp AVX2 (+FMA F16C; no AVX-512, no AMX)"``
+    """
+    if backend == "torch":
+        import torch
+
+        caps = [f"torch ATen {torch.backends.cpu.get_cpu_capability()}"]
+        for name, var in (("MKL", "MKL_ENABLE_INSTRUCTIONS"), ("oneDNN", "ONEDNN_MAX_CPU_ISA")):
+            caps.append(f"{name} {os.environ.get(var, 'best available')}")
+        return ", ".join(caps)
+    from sb3_qmix.planners.llm_llamacpp import system_info
+
+    info = system_info()
+    on = {part.split("=")[0].strip() for part in info.replace("|", "\n").splitlines() if part.strip().endswith("= 1")}
+    top = next((isa for isa in ("AMX_INT8", "AVX512", "AVX2", "AVX") if isa in on), "no AVX")
+    extras = " ".join(x for x in ("FMA", "F16C", "BMI2", "AVX_VNNI") if x in on)
+    missing = [name for isa, name in (("AVX512", "AVX-512"), ("AMX_INT8", "AMX")) if isa not in on]
+    return f"llama.cpp {top} (+{extras}" + (f"; no {', no '.join(missing)})" if missing else ")")
+
+
+def cpu_model() -> str:
+    """:return: the CPU's model name and whether it has AVX-512 / AMX (what a build may leave unused)"""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return platform.processor() or platform.machine()
+    name = next((ln.split(":", 1)[1].strip() for ln in text.splitlines() if ln.startswith("model name")), "?")
+    flags = next((ln.split(":", 1)[1].split() for ln in text.splitlines() if ln.startswith("flags")), [])
+    has = [f for f in ("avx2", "avx512f", "amx_tile") if f in flags]
+    return f"{name}, {os.cpu_count()} cores, CPU flags {' '.join(has)}"
+
+
+def held_out_states(n_agents: int, n: int, seed: int) -> np.ndarray:
+    """``n`` simple_spread states, each from its own episode (reset seed ``seed + i``), after 0-10 random steps.
+
+    :return: observations, shape (n, n_agents, obs_dim)
+    """
+    from sb3_qmix.envs import ParallelEnvAdapter
+    from sb3_qmix.envs.mpe2_versions import mpe2_module
+
+    env = ParallelEnvAdapter(mpe2_module("simple_spread").parallel_env(N=n_agents, max_cycles=25))
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n):
+        obs, _ = env.reset(seed=seed + i)
+        for _ in range(int(rng.integers(0, 11))):
+            obs, *_ = env.step(rng.integers(0, 5, n_agents))
+        out.append(obs["obs"])
+    return np.stack(out)
+
+
+def allocation_scores(chosen: np.ndarray, states: np.ndarray) -> dict[str, float]:
+    """Per-agent agreement of allocations with the optimum (Hungarian on the prompt's numbers), split by conflicts."""
+    from scipy.optimize import linear_sum_assignment
+
+    from sb3_qmix.planners.allocation import AllocationPrompt
+    from sb3_qmix.planners.tasks import get_task
+
+    view, prompt = get_task("simple_spread").parse(states), AllocationPrompt()
+    costs = np.stack([prompt.costs(view, e) for e in range(view.n_envs)])
+    optimal = np.stack([linear_sum_assignment(c)[1] for c in costs])
+    conflict = np.array([len(set(row)) < len(row) for row in costs.argmin(-1).tolist()])
+    right = chosen == optimal
+    return {
+        "agent": float(right.mean()),
+        "conflict_agent": float(right[conflict].mean()) if conflict.any() else float("nan"),
+        "other_agent": float(right[~conflict].mean()) if (~conflict).any() else float("nan"),
+        "conflict_share": float(conflict.mean()),
+    }
+
+
+def rule_allocation(states: np.ndarray) -> np.ndarray:
+    """The no-LLM rule: agents in order, each takes its nearest landmark not yet taken."""
+    from sb3_qmix.planners.allocation import AllocationPrompt, decode_allocation
+    from sb3_qmix.planners.tasks import get_task
+
+    view, prompt = get_task("simple_spread").parse(states), AllocationPrompt()
+    return decode_allocation(-np.stack([prompt.costs(view, e) for e in range(view.n_envs)]).astype(float), "sequential")
+
+
+def backends_main(args: argparse.Namespace) -> None:
+    """Allocation latency and agreement of the torch and llama.cpp backends (see the module docstring)."""
+    import torch
+
+    from sb3_qmix.planners import LLMPlanner
+
+    torch.set_num_threads(args.threads)
+    backends = args.backends.split(",")
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
+    print(f"# LLMPlanner(mode='allocate') backends, {args.queries} timed queries per row, {args.threads} thread(s)")
+    print(f"# {cpu_model()}, load average {load:.1f} at start")
+    print(f"# command: python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
+    labels = {b: cpu_label(b) for b in backends}
+    for b in backends:
+        print(f"# {b}: {labels[b]}")
+
+    def make(backend: str, adapter: str | None = None) -> LLMPlanner:
+        kwargs = {"dtype": args.torch_dtype} if backend == "torch" else {"n_threads": args.threads}
+        return LLMPlanner(mode="allocate", backend=backend, adapter=adapter, seed=args.seed, progress=False, **kwargs)
+
+    planners = {b: make(b) for b in backends}
+    rows = []
+    for n in (int(x) for x in args.sizes.split(",")):
+        batch = observations(n, args.warmup + args.queries, args.seed)
+        for b, planner in planners.items():
+            timing = time_queries(_Query(lambda obs, p=planner: p.allocate(obs["obs"][None])), batch, args.warmup)
+            rows.append((n, b, timing))
+            print(f"  N={n} {b:<9} median {timing['median_ms']:.0f} ms, CPU {timing['cpu_median_ms']:.0f} ms [{labels[b]}]",
+                  flush=True)  # fmt: skip
+    print(f"\n{'N':>2} {'backend':<10} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8}  instruction set")
+    for n, b, t in rows:
+        print(f"{n:>2} {b:<10} {t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f}  {labels[b]}")
+    if not args.agreement:
+        return
+    n = int(args.sizes.split(",")[0])
+    states = held_out_states(n, args.agreement, args.heldout_seed)
+    rule = allocation_scores(rule_allocation(states), states)
+    print(f"\n# agreement on {len(states)} held-out states, N={n} (reset seeds {args.heldout_seed}.."
+          f"{args.heldout_seed + len(states) - 1}; {rule['conflict_share']:.0%} conflict states)")  # fmt: skip
+    print(f"rule 'nearest free landmark': {rule['agent']:.1%} of agents optimal (conflicts {rule['conflict_agent']:.1%}, "
+          f"others {rule['other_agent']:.1%})")  # fmt: skip
+    variants = [("base", None)] + ([("adapter", args.adapter)] if args.adapter else [])
+    for name, adapter in variants:
+        answers = {}
+        for b in backends:
+            planner = planners[b] if adapter is None else make(b, adapter)
+            answers[b] = np.concatenate([planner.allocate(states[i : i + 25]) for i in range(0, len(states), 25)])
+            score = allocation_scores(answers[b], states)
+            print(f"{name:<8} {b:<9} {score['agent']:.1%} of agents optimal (conflicts {score['conflict_agent']:.1%}, "
+                  f"others {score['other_agent']:.1%}) [{labels[b]}]", flush=True)  # fmt: skip
+        if len(answers) == 2:
+            a, c = answers.values()
+            same = (a == c).all(axis=1)
+            print(f"{name:<8} backends agree on {same.mean():.1%} of states ({int(same.sum())}/{len(same)}), "
+                  f"{(a == c).mean():.1%} of agents", flush=True)  # fmt: skip
 
 
 class _Query:
@@ -137,7 +290,16 @@ def main() -> None:
     parser.add_argument("--unconstrained", type=int, default=0, help="states answered by plain generation too")
     parser.add_argument("--variants", default="shipped,no-prefix-cache,float32")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--backends", default=None, help="compare backends, e.g. 'torch,llama.cpp' (see the docstring)")
+    parser.add_argument("--sizes", default="3,8", help="--backends: numbers of agents timed")
+    parser.add_argument("--agreement", type=int, default=300, help="--backends: held-out states compared (0: none)")
+    parser.add_argument("--heldout-seed", type=int, default=900_000, help="--backends: first reset seed of those states")
+    parser.add_argument("--adapter", default=None, help="--backends: a fine-tuned allocation adapter compared too")
+    parser.add_argument("--torch-dtype", default="float32", help="--backends: the torch backend's dtype")
     args = parser.parse_args()
+    if args.backends:
+        backends_main(args)
+        return
     if args.sweep:
         sweep(args)
         return
@@ -154,7 +316,7 @@ def main() -> None:
     print(f"# command: python benchmarks/llm_latency.py {' '.join(sys.argv[1:])}")
 
     start = time.perf_counter()
-    shipped = LLMPlanner(seed=args.seed, progress=False)
+    shipped = LLMPlanner(seed=args.seed, progress=False, backend="torch")
     print(f"model load (from cache) {time.perf_counter() - start:.1f} s, dtype {shipped.dtype}, device {shipped.device}")
     prefix, state = shipped.prompt_ids(shipped.prompts_for(batch[0]["obs"][None])[0])
     cues = sum(len(c) for c in shipped.cue_ids(args.n_agents))
@@ -179,6 +341,7 @@ def main() -> None:
         if variant == "no-prefix-cache":
             shipped.use_prefix_cache = True
 
+    print(f"# backend torch: {cpu_label('torch')}")
     print(f"\n{'variant':<16} {'dtype':<9} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8} {'invalid':>8}")
     for variant, dtype, t, invalid in rows:
         print(f"{variant:<16} {dtype:<9} {t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f} {invalid:8.1%}")

@@ -461,7 +461,7 @@ def main() -> None:
         return
     policies: dict[str, Any] = {"random": None, "A*": AStarPlanner(), "Hungarian, velocity lead": HungarianPlanner()}
     if not args.skip_base:
-        base = LLMPlanner(seed=args.seed, progress=False)  # the shipped default: Gemma 3 270M, scale-10 prompt
+        base = LLMPlanner(seed=args.seed, progress=False, backend="torch")  # shipped default, scale-10 prompt; .model reused
         summary["agreement"]["base Gemma 3 270M (shipped prompt)"] = agreement(act(base), heldout)
         if args.scale != base.prompt.scale:
             base_scaled = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)

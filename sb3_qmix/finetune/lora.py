@@ -344,7 +344,7 @@ def finetune_planner(
     torch.manual_seed(seed)
     planner = LLMPlanner(
         base_model, tokenizer, mode=mode, prompt=prompt, chat_template=chat_template, device=device, dtype=dtype,
-        use_prefix_cache=False, progress=progress,
+        use_prefix_cache=False, progress=progress, backend="torch",  # training runs on torch, whatever is installed
     )  # fmt: skip
     accuracy_before = _accuracy(planner, eval_records, batch_size)
     train_set, eval_set = _Examples(planner, train_records), _Examples(planner, eval_records)

@@ -187,7 +187,6 @@ class LbfPlanner(GridPlanner):
         if n_food**n <= self.max_allocations:
             candidates = itertools.product(range(n_food), repeat=n)
         else:  # greedy: everyone to the item the whole team reaches soonest, as a fallback
-
             def team_time(f: int) -> float:
                 return sum(min(maps[f][c][s] for c in sides[f]) if sides[f] else INF for s in starts)
 
@@ -234,7 +233,6 @@ class LbfPlanner(GridPlanner):
                 loading.update(adjacent)
         horizon = self.horizon or 2 * (w.n_rows + w.n_cols)
         heur = [maps[food_of[i]].get(target[i]) if food_of[i] >= 0 else None for i in range(n)]
-
         # loading and arrived agents first (they stay), then the nearest to their cells
         def rank(i: int) -> tuple[bool, bool, float, int]:
             return (i not in loading, starts[i] != target[i], heur[i][starts[i]] if heur[i] else 0.0, i)

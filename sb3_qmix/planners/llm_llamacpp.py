@@ -10,7 +10,9 @@ same as :mod:`sb3_qmix.planners.llm_scoring`'s, built from llama.cpp's own means
   sequences at once (one per agent) and each agent's answer cue to its own sequence, so every
   branch sees the prefix and its state but no other branch, at the positions it would have on
   its own (the tree batch of the torch backend);
-- only the branch ends produce logits, and only the label tokens' logits are read;
+- only the branch ends are read, as hidden states (llama.cpp's last-token pooling, which skips
+  its 262k-row vocabulary head), and multiplied by the output-embedding rows of the label tokens
+  only, dequantised from the GGUF file (:class:`LabelHead`);
 - afterwards every cell past the prefix is removed, so the next query starts from the prefix.
 
 Tokenization is llama.cpp's own (from the GGUF file), wrapped as :class:`LlamaCppTokenizer` so
@@ -44,6 +46,35 @@ def llama_cpp_available() -> bool:
     return importlib.util.find_spec("llama_cpp") is not None
 
 
+#: llama.cpp's log levels (ggml_log_level): only errors are shown, and the last ones are kept for messages
+_GGML_LOG_ERROR = 4
+_GGML_LOG_CONT = 5
+_log_state: dict[str, Any] = {"callback": None, "last_errors": [], "level": 0}
+
+
+def _install_quiet_log(lib: Any) -> None:
+    """Route llama.cpp's log through a callback that prints errors only (its default prints every load line)."""
+    if _log_state["callback"] is not None:
+        return
+
+    @lib.llama_log_callback
+    def callback(level: int, text: bytes, user_data: Any) -> None:
+        if level != _GGML_LOG_CONT:
+            _log_state["level"] = level
+        if _log_state["level"] >= _GGML_LOG_ERROR and level != 1:  # 1: debug
+            line = text.decode("utf-8", "replace")
+            _log_state["last_errors"] = (_log_state["last_errors"] + [line.strip()])[-5:]
+            logging.getLogger("sb3_qmix.llama_cpp").error(line.rstrip())
+
+    _log_state["callback"] = callback  # keep the ctypes callback alive
+    lib.llama_log_set(callback, ctypes.c_void_p(0))
+
+
+def last_llama_errors() -> str:
+    """:return: llama.cpp's last error lines, for messages (empty when none)"""
+    return " ".join(_log_state["last_errors"])
+
+
 def require_llama_cpp() -> Any:
     """Import llama-cpp-python or say how to install it.
 
@@ -54,7 +85,7 @@ def require_llama_cpp() -> Any:
         import llama_cpp
     except ImportError as err:
         raise ImportError(f"LLMPlanner(backend='llama.cpp') needs llama-cpp-python ({err}). Fix: {INSTALL_HINT}.") from err
-    logging.getLogger("llama-cpp-python").setLevel(logging.ERROR)  # its default prints every load line
+    _install_quiet_log(llama_cpp)
     return llama_cpp
 
 
@@ -117,6 +148,44 @@ class LlamaCppTokenizer:
         return b"".join(pieces).decode("utf-8", "replace")
 
 
+class LabelHead:
+    """The output-embedding rows of a few tokens, dequantised from a GGUF file, and the model's logit soft-capping.
+
+    :param model_path: the ``.gguf`` model file
+    """
+
+    def __init__(self, model_path: str | os.PathLike) -> None:
+        from gguf import GGUFReader
+
+        reader = GGUFReader(str(model_path))
+        tensors = {t.name: t for t in reader.tensors}
+        self._tensor = tensors.get("output.weight", tensors.get("token_embd.weight"))  # tied embeddings: token_embd
+        if self._tensor is None:
+            raise ValueError(f"{model_path} has neither output.weight nor token_embd.weight; is it a causal LM?")
+        field = reader.fields["general.architecture"]
+        arch = bytes(field.parts[field.data[0]]).decode()
+        cap = reader.fields.get(f"{arch}.final_logit_softcapping")
+        self.softcap = float(cap.parts[cap.data[0]][0]) if cap is not None else 0.0
+        self._rows: dict[tuple[int, ...], np.ndarray] = {}
+
+    def rows(self, token_ids: Sequence[int]) -> np.ndarray:
+        """:return: the rows of ``token_ids``, float32, shape (len(token_ids), n_embd)"""
+        key = tuple(int(t) for t in token_ids)
+        if key not in self._rows:
+            from gguf import dequantize
+
+            raw = np.asarray(self._tensor.data)[list(key)]
+            self._rows[key] = np.asarray(dequantize(raw, self._tensor.tensor_type), dtype=np.float32).reshape(len(key), -1)
+        return self._rows[key]
+
+    def logits(self, hidden: np.ndarray, token_ids: Sequence[int]) -> np.ndarray:
+        """:return: the logits of ``token_ids`` for final hidden states ``hidden`` (..., n_embd), soft-capped"""
+        logits = hidden @ self.rows(token_ids).T
+        if self.softcap:
+            logits = np.tanh(logits / self.softcap) * self.softcap
+        return logits.astype(np.float32)
+
+
 class LlamaCppScorer:
     """A GGUF causal LM in llama.cpp that scores label tokens after answer cues (see the module docstring).
 
@@ -151,7 +220,10 @@ class LlamaCppScorer:
         params.n_gpu_layers = 0
         self._model = lib.llama_model_load_from_file(str(self.model_path).encode(), params)
         if not self._model:
-            raise RuntimeError(f"llama.cpp could not load {self.model_path} (not a GGUF model of an architecture it knows?).")
+            raise RuntimeError(
+                f"llama.cpp could not load {self.model_path} ({last_llama_errors() or 'no message'}); not a GGUF model "
+                "of an architecture this llama.cpp knows?"
+            )
         self._adapter = None
         self._ctx = None
         ctx_params = lib.llama_context_default_params()
@@ -162,6 +234,10 @@ class LlamaCppScorer:
         ctx_params.kv_unified = True  # the prefix's cells are shared by every sequence, not copied
         ctx_params.swa_full = True  # sliding layers keep every cell, so removing the branches always succeeds
         ctx_params.no_perf = True
+        ctx_params.type_k = ctx_params.type_v = lib.GGML_TYPE_F32  # keys and values as torch keeps them, not float16
+        ctx_params.flash_attn_type = lib.LLAMA_FLASH_ATTN_TYPE_DISABLED
+        ctx_params.embeddings = True  # read the branch ends' hidden states ...
+        ctx_params.pooling_type = lib.LLAMA_POOLING_TYPE_LAST  # ... one per sequence, and skip the vocabulary head
         self._ctx = lib.llama_init_from_model(self._model, ctx_params)
         if not self._ctx:
             raise RuntimeError(f"llama.cpp could not create a context for {self.model_path} (n_ctx={n_ctx}).")
@@ -180,6 +256,8 @@ class LlamaCppScorer:
         self.n_ctx, self.n_seq_max, self.n_threads = int(n_ctx), int(n_seq_max), int(n_threads)
         self.tokenizer = LlamaCppTokenizer(lib, lib.llama_model_get_vocab(self._model))
         self.n_vocab = self.tokenizer.vocab_size
+        self.n_embd = int(lib.llama_model_n_embd(self._model))
+        self.head = LabelHead(self.model_path)
         self._prefix: tuple[int, ...] | None = None
 
     def close(self) -> None:
@@ -214,26 +292,26 @@ class LlamaCppScorer:
     # -- decoding -------------------------------------------------------------------------------
 
     def _decode(self, entries: list[tuple[int, int, Sequence[int], bool]]) -> None:
-        """One ``llama_decode`` of ``(token, position, sequence ids, wants logits)`` entries."""
+        """One ``llama_decode`` of ``(token, position, sequence ids, is a branch end)`` entries."""
         lib = self._lib
         max_seqs = max(len(e[2]) for e in entries)
         batch = lib.llama_batch_init(len(entries), 0, max_seqs)
         try:
-            for i, (token, pos, seqs, logits) in enumerate(entries):
+            for i, (token, pos, seqs, _end) in enumerate(entries):
                 batch.token[i] = token
                 batch.pos[i] = pos
                 batch.n_seq_id[i] = len(seqs)
                 for s, seq in enumerate(seqs):
                     batch.seq_id[i][s] = seq
-                batch.logits[i] = 1 if logits else 0
+                batch.logits[i] = 1  # every token is an output of an embeddings context; pooling picks the ends
             batch.n_tokens = len(entries)
             status = lib.llama_decode(self._ctx, batch)
         finally:
             lib.llama_batch_free(batch)
         if status != 0:
             raise RuntimeError(
-                f"llama_decode failed (status {status}) on {len(entries)} tokens; a prompt longer than the context "
-                f"(n_ctx={self.n_ctx})? Fix: LLMPlanner(..., llama_n_ctx=...) larger."
+                f"llama_decode failed (status {status}) on {len(entries)} tokens ({last_llama_errors() or 'no message'}); "
+                f"a prompt longer than the context (n_ctx={self.n_ctx})? Fix: LLMPlanner(..., llama_n_ctx=...) larger."
             )
 
     def _ensure_prefix(self, prefix: Sequence[int]) -> None:
@@ -288,20 +366,20 @@ class LlamaCppScorer:
                     "LLMPlanner(..., llama_n_ctx=...) larger."
                 )
             entries: list[tuple[int, int, Sequence[int], bool]] = []
-            ends: list[int] = []
             for k, row in enumerate(rows[start:stop]):
                 seqs = tuple(range(1 + k * n_agents, 1 + (k + 1) * n_agents))
                 entries += [(t, p + i, seqs, False) for i, t in enumerate(row)]
                 for j, cue in enumerate(cues):
                     base = p + len(row)
                     entries += [(t, base + i, (seqs[j],), i == len(cue) - 1) for i, t in enumerate(cue)]
-                    ends.append(len(entries) - 1)
             try:
                 self._decode(entries)
-                for n, index in enumerate(ends):
-                    pointer = self._lib.llama_get_logits_ith(self._ctx, index)
-                    logits = np.ctypeslib.as_array(pointer, shape=(self.n_vocab,))
-                    out[start + n // n_agents, n % n_agents] = logits[labels]
+                hidden = np.empty((stop - start, n_agents, self.n_embd), dtype=np.float32)
+                for k in range(stop - start):
+                    for j in range(n_agents):  # a branch's last token is its sequence's last: the pooled state
+                        pointer = self._lib.llama_get_embeddings_seq(self._ctx, 1 + k * n_agents + j)
+                        hidden[k, j] = np.ctypeslib.as_array(pointer, shape=(self.n_embd,))
+                out[start:stop] = self.head.logits(hidden, labels.tolist())
             finally:
                 self._lib.llama_memory_seq_rm(self._memory, -1, p, -1)  # back to the prefix alone
             start = stop

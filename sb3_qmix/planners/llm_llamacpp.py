@@ -1,8 +1,9 @@
 """The llama.cpp backend of :class:`~sb3_qmix.planners.LLMPlanner`: the same scoring on a GGUF file, natively.
 
-The torch backend dequantises the shipped Q4_K_M GGUF into a float32 model; llama.cpp runs the
-quantised weights as they are, several times faster on CPUs without AMX. The scoring is the
-same as :mod:`sb3_qmix.planners.llm_scoring`'s, built from llama.cpp's own means:
+The torch backend dequantises the shipped Q4_K_M GGUF into a float32 model (about 1 GB, converted
+once, about 15 s to load); llama.cpp runs the quantised weights as they are (the 250 MB file,
+mapped, about 2 s to load). Which one answers a query faster depends on the CPU: see the figures
+of ``benchmarks/llm_latency.py --backends`` in the docs. The scoring is the same as :mod:`sb3_qmix.planners.llm_scoring`'s, built from llama.cpp's own means:
 
 - the fixed instructions are decoded once into sequence 0 of the KV cache, and their cells are
   shared with every other sequence (``llama_memory_seq_cp`` on a unified cache copies no data);

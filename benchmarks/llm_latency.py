@@ -235,14 +235,15 @@ def backends_main(args: argparse.Namespace) -> None:
 
     planners = {b: make(b) for b in backends}
     rows = []
-    for n in (int(x) for x in args.sizes.split(",")):
+    for n in (int(x) for x in args.sizes.split(",")) if args.queries else ():
         batch = observations(n, args.warmup + args.queries, args.seed)
         for b, planner in planners.items():
             timing = time_queries(_Query(lambda obs, p=planner: p.allocate(obs["obs"][None])), batch, args.warmup)
             rows.append((n, b, timing))
             print(f"  N={n} {b:<9} median {timing['median_ms']:.0f} ms, CPU {timing['cpu_median_ms']:.0f} ms [{labels[b]}]",
                   flush=True)  # fmt: skip
-    print(f"\n{'N':>2} {'backend':<10} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8}  instruction set")
+    if rows:
+        print(f"\n{'N':>2} {'backend':<10} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8}  instruction set")
     for n, b, t in rows:
         print(f"{n:>2} {b:<10} {t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f}  {labels[b]}")
     if not args.agreement:
@@ -254,7 +255,7 @@ def backends_main(args: argparse.Namespace) -> None:
           f"{args.heldout_seed + len(states) - 1}; {rule['conflict_share']:.0%} conflict states)")  # fmt: skip
     print(f"rule 'nearest free landmark': {rule['agent']:.1%} of agents optimal (conflicts {rule['conflict_agent']:.1%}, "
           f"others {rule['other_agent']:.1%})")  # fmt: skip
-    variants = [("base", None)] + ([("adapter", args.adapter)] if args.adapter else [])
+    variants = ([] if args.skip_base_agreement else [("base", None)]) + ([("adapter", args.adapter)] if args.adapter else [])
     for name, adapter in variants:
         answers = {}
         for b in backends:
@@ -284,7 +285,9 @@ def main() -> None:
     parser.add_argument("--sweep-scales", default="10,100", help="actions-mode prompt resolutions in the sweep")
     parser.add_argument("--sweep-modes", default="actions,allocate", help="modes in the sweep")
     parser.add_argument("--n-agents", type=int, default=3)
-    parser.add_argument("--queries", type=int, default=30, help="timed queries per variant (after warm-up)")
+    parser.add_argument(
+        "--queries", type=int, default=30, help="timed queries per variant (after warm-up; --backends: 0 skips)"
+    )
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2, help="torch threads (the target machine has 2 cores)")
     parser.add_argument("--unconstrained", type=int, default=0, help="states answered by plain generation too")
@@ -296,6 +299,7 @@ def main() -> None:
     parser.add_argument("--heldout-seed", type=int, default=900_000, help="--backends: first reset seed of those states")
     parser.add_argument("--adapter", default=None, help="--backends: a fine-tuned allocation adapter compared too")
     parser.add_argument("--torch-dtype", default="float32", help="--backends: the torch backend's dtype")
+    parser.add_argument("--skip-base-agreement", action="store_true", help="--backends: only the adapter's agreement")
     args = parser.parse_args()
     if args.backends:
         backends_main(args)

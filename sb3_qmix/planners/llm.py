@@ -253,9 +253,12 @@ class LLMPlanner(BasePlanner):
     :param allocate_every: allocation mode: planner calls an allocation is executed for before
         the model is asked again about the same world (a new episode always asks anew)
     :param cache: a file for the persistent answer cache (JSONL, created when missing):
-        deterministic answers are looked up there first, keyed by model, adapter, mode, prompt
-        version, template and prompt text; a rerun of the same seed then asks the model
-        nothing. An unreadable file is reported once and ignored. None: no cache
+        deterministic answers are looked up there first, keyed by model and its weights'
+        identity (:func:`model_identity`), backend, dtype, 8-bit loading, adapter (weights and
+        ``adapter_config.json``), mode, prompt version, template and prompt text; a rerun of
+        the same seed then asks the model nothing. A folder is refused here; an unreadable
+        file is reported once and set aside, an unwritable one reported once (the run goes
+        on). None: no cache
     :param device: where the model runs
     :param dtype: weights' dtype (see :func:`~sb3_qmix.planners.llm_loading.resolve_dtype`)
     :param load_in_8bit: 8-bit weights with bitsandbytes (CUDA only)

@@ -3,11 +3,12 @@
 The torch backend dequantises the shipped Q4_K_M GGUF into a float32 model (about 1 GB, converted
 once, about 15 s to load); llama.cpp runs the quantised weights as they are (the 250 MB file,
 mapped, about 2 s to load). Which one answers a query faster depends on the CPU: see the figures
-of ``benchmarks/llm_latency.py --backends`` in the docs. The scoring is the same as :mod:`sb3_qmix.planners.llm_scoring`'s, built from llama.cpp's own means:
+of ``benchmarks/llm_latency.py --backends`` in the docs. The scoring is the same as
+:mod:`sb3_qmix.planners.llm_scoring`'s, built from llama.cpp's own means:
 
 - the fixed instructions are decoded once into sequence 0 of the KV cache, and their cells are
   shared with every other sequence (``llama_memory_seq_cp`` on a unified cache copies no data);
-- one query is **one** ``llama_decode``: each environment's state tokens belong to ``N``
+- one environment is **one** ``llama_decode``: its state tokens belong to ``N``
   sequences at once (one per agent) and each agent's answer cue to its own sequence, so every
   branch sees the prefix and its state but no other branch, at the positions it would have on
   its own (the tree batch of the torch backend);
@@ -197,6 +198,11 @@ class LlamaCppScorer:
     :param n_ctx: KV cache cells: the prefix plus every token of one decode must fit
     :param n_seq_max: sequences of the cache: one for the prefix, one per agent of each
         environment decoded together (larger batches are split)
+    :param rows_per_decode: environments decoded together (default 1). With more, llama.cpp's
+        CPU kernels round a row's activations differently depending on where it sits in the
+        batch: the same prompt scored up to 0.75 logits apart (measured), so an answer would
+        depend on the other environments of the batch. One per decode gives every prompt the
+        same scores whatever the batch, and keeps attention from spanning every row's cells
     :raises ImportError: without llama-cpp-python (naming the extra)
     :raises FileNotFoundError: for a missing model or adapter file
     :raises RuntimeError: when llama.cpp cannot load the file or create its context
@@ -209,6 +215,7 @@ class LlamaCppScorer:
         n_threads: int = 1,
         n_ctx: int = 4096,
         n_seq_max: int = 64,
+        rows_per_decode: int = 1,
     ) -> None:
         lib = require_llama_cpp()
         self._lib = lib
@@ -255,6 +262,7 @@ class LlamaCppScorer:
             if lib.llama_set_adapters_lora(self._ctx, adapters, 1, scales) != 0:
                 raise RuntimeError(f"llama.cpp could not apply the LoRA adapter {lora_path}.")
         self.n_ctx, self.n_seq_max, self.n_threads = int(n_ctx), int(n_seq_max), int(n_threads)
+        self.rows_per_decode = max(1, int(rows_per_decode))
         self.tokenizer = LlamaCppTokenizer(lib, lib.llama_model_get_vocab(self._model))
         self.n_vocab = self.tokenizer.vocab_size
         self.n_embd = int(lib.llama_model_n_embd(self._model))
@@ -353,9 +361,13 @@ class LlamaCppScorer:
         cue_len = sum(len(c) for c in cues)
         start = 0
         while start < len(rows):
-            # as many rows as the sequences and the context hold, at least one
+            # as many rows as the sequences, the context and rows_per_decode allow, at least one
             stop, tokens = start, 0
-            while stop < len(rows) and 1 + (stop - start + 1) * n_agents <= self.n_seq_max:
+            while (
+                stop < len(rows)
+                and stop - start < self.rows_per_decode
+                and 1 + (stop - start + 1) * n_agents <= self.n_seq_max
+            ):
                 need = len(rows[stop]) + cue_len
                 if stop > start and p + tokens + need > self.n_ctx:
                     break

@@ -516,7 +516,7 @@ def measure_base(args: argparse.Namespace, prompt: Any, heldout: list[dict[str, 
     """Measure the base model's agreement (shipped prompt, and the fine-tuning prompt); :return: the base planner."""
     from sb3_qmix.planners import LLMPlanner
 
-    base = LLMPlanner(seed=args.seed, progress=False)  # the shipped default: Gemma 3 270M, scale-10 prompt
+    base = LLMPlanner(seed=args.seed, progress=False, backend="torch")  # shipped default, scale-10 prompt; .model reused
     summary["agreement"]["base Gemma 3 270M (shipped prompt)"] = agreement(act(base), heldout)
     if args.scale != base.prompt.scale:
         base_scaled = LLMPlanner(base.model, base.tokenizer, prompt=prompt, seed=args.seed)

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import math
 import os
-import warnings
 from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_qmix.deprecation import UNSET, renamed
 from sb3_qmix.expert.budgets import QueryBudget
 from sb3_qmix.expert.demonstrations import DemonstrationSettings, advice_labels
 from sb3_qmix.expert.gate import UncertaintyGate
@@ -18,16 +18,6 @@ from sb3_qmix.expert.planner_calls import PlannerCaller
 from sb3_qmix.expert.recording import ExpertStepRecorder, ObsSlice, Recorder
 from sb3_qmix.expert.schedules import HandOverSchedule
 from sb3_qmix.expert.validation import check_count, check_fraction
-
-_UNSET: Any = object()  # a deprecated argument not given (None means something for some of them)
-
-
-def _renamed(old_value: Any, old_name: str, value: Any, name: str) -> Any:
-    """:return: ``value``, or ``old_value`` given under the deprecated ``old_name`` (with a warning)."""
-    if old_value is _UNSET:
-        return value
-    warnings.warn(f"{old_name} is deprecated: use {name} (the same setting).", DeprecationWarning, stacklevel=3)
-    return old_value
 
 
 class ExpertExplorationCallback(BaseCallback):
@@ -188,9 +178,9 @@ class ExpertExplorationCallback(BaseCallback):
         recorder: Recorder | None = None,
         seed: int | None = None,
         verbose: int = 0,
-        expert_margin: Any = _UNSET,
-        expert_margin_gap: Any = _UNSET,
-        expert_margin_decay: Any = _UNSET,
+        expert_margin: Any = UNSET,
+        expert_margin_gap: Any = UNSET,
+        expert_margin_decay: Any = UNSET,
     ) -> None:
         super().__init__(verbose)
         check_count("plan_horizon", plan_horizon, low=1)
@@ -199,9 +189,9 @@ class ExpertExplorationCallback(BaseCallback):
         self.gate = UncertaintyGate(uncertainty_threshold, target_query_rate, int(plan_horizon), window, adapt_rate)
         self.budget = QueryBudget(max_query_fraction, max_queries, max_planner_seconds)
         self.schedule = HandOverSchedule(warmup_steps, warmup_expert_fraction, jump_start_steps, jump_start_fraction)
-        margin_loss_weight = _renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
-        margin = _renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
-        margin_loss_decay = _renamed(expert_margin_decay, "expert_margin_decay", margin_loss_decay, "margin_loss_decay")
+        margin_loss_weight = renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
+        margin = renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
+        margin_loss_decay = renamed(expert_margin_decay, "expert_margin_decay", margin_loss_decay, "margin_loss_decay")
         self.demonstrations = DemonstrationSettings(
             margin_loss_weight, margin, margin_loss_decay, expert_batch_share, protected_fraction, demo_threshold
         )

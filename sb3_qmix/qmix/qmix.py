@@ -29,6 +29,7 @@ from stable_baselines3.common.utils import LinearSchedule, polyak_update
 from stable_baselines3.common.vec_env import DummyVecEnv, VecEnv
 
 from sb3_qmix.common.buffers import EpisodeReplayBuffer
+from sb3_qmix.deprecation import UNSET, renamed
 from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.make import env_from_name
 from sb3_qmix.qmix.agent_dicts import check_team_shape, from_agent_dict
@@ -50,14 +51,6 @@ MAX_DEFAULT_SEQUENCE = 100  # longer episodes are learnt from as windows of this
 
 def _is_pettingzoo(env: Any) -> bool:
     return isinstance(env, AECEnv) or is_parallel_env(env)  # look-alikes of ParallelEnv too
-
-
-def _renamed(old_value: Any, old_name: str, value: Any, name: str) -> Any:
-    """:return: ``value``, or ``old_value`` given under the deprecated ``old_name`` (with a warning)."""
-    if old_value is None:
-        return value
-    warnings.warn(f"{old_name} is deprecated: use {name} (the same setting).", DeprecationWarning, stacklevel=3)
-    return old_value
 
 
 class QMIX(OffPolicyAlgorithm):
@@ -192,8 +185,8 @@ class QMIX(OffPolicyAlgorithm):
         seed: int | None = None,
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
-        expert_margin: float | None = None,
-        expert_margin_gap: float | None = None,
+        expert_margin: Any = UNSET,
+        expert_margin_gap: Any = UNSET,
     ) -> None:
         #: the env's name and keyword arguments when it was given by name (saved with the model, so that
         #: ``sb3-qmix eval`` and ``QMIX.load(path, env=model.env_name)`` find it again); else ``None``
@@ -256,8 +249,8 @@ class QMIX(OffPolicyAlgorithm):
             raise ValueError(f"Unknown ensemble_type {ensemble_type!r}. Fix: use 'mixers' or 'heads'.")
         self.ensemble_type = ensemble_type
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
-        margin_loss_weight = _renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
-        margin = _renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
+        margin_loss_weight = renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
+        margin = renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
         if margin_loss_weight < 0 or margin < 0:
             raise ValueError(f"margin_loss_weight and margin must be >= 0, got {margin_loss_weight}, {margin}.")
         self.margin_loss_weight = margin_loss_weight

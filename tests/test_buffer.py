@@ -41,7 +41,7 @@ def test_staggered_episodes_from_two_envs_are_stored_whole():
     np.testing.assert_array_equal(buf.obs[first, :3, 0, 0], [0, 1, 2])  # T+1 observations, terminal one last
     np.testing.assert_array_equal(buf.obs[second, :4, 0, 0], [10, 11, 12, 13])
     np.testing.assert_array_equal(buf.terminated[first, :2], [0, 1])
-    np.testing.assert_array_equal(buf.terminated[second, :3], [0, 0, 0]), "a time limit is not terminal"
+    np.testing.assert_array_equal(buf.terminated[second, :3], [0, 0, 0], err_msg="a time limit is not terminal")
     sample = buf._get_samples(np.array([first, second]))
     assert sample.obs.shape == (2, 4, N_AGENTS, OBS_DIM)  # cut to the longest episode (3 steps) + 1
     np.testing.assert_array_equal(sample.filled.numpy(), [[1, 1, 0], [1, 1, 1]])
@@ -74,7 +74,7 @@ def test_long_episode_continues_in_a_new_slot():
     for t in range(5):
         buf.add(batch([t]), batch([t + 1]), np.zeros((1, 2)), np.array([0.0]), np.array([t == 4]), [{}])
     np.testing.assert_array_equal(buf.obs[0, :3, 0, 0], [0, 1, 2])
-    np.testing.assert_array_equal(buf.obs[1, :3, 0, 0], [2, 3, 4]), "the chunk starts from the last next_obs"
+    np.testing.assert_array_equal(buf.obs[1, :3, 0, 0], [2, 3, 4], err_msg="the chunk starts from the last next_obs")
     np.testing.assert_array_equal(buf.obs[2, :2, 0, 0], [4, 5])
     assert buf.size() == 5 and buf.n_complete() == 3
 

@@ -180,3 +180,14 @@ def test_masked_grid_action_is_a_failure_and_never_taught():
     assert callback.n_failures == before + 1, "the masked expert action counts as a failure"
     assert not used.any(), "and is not stored as an expert label"
     np.testing.assert_array_equal(executed, agents)  # the agents' own actions are executed
+
+
+def test_runs_on_grid_envs_are_compared_with_their_grid_expert():
+    from sb3_qmix.experiments.evaluation import reference_returns, scripted_reference
+    from sb3_qmix.planners import HungarianPlanner, LbfPlanner, RwarePlanner
+
+    kinds = {env: type(scripted_reference(env)[1]) for env in ("simple_spread_v3", RWARE, LBF)}
+    assert kinds == {"simple_spread_v3": HungarianPlanner, RWARE: RwarePlanner, LBF: LbfPlanner}
+    assert scripted_reference("two_step_v0") is None
+    refs = reference_returns(LBF, None, n_eval_episodes=3, seed=0)
+    assert refs["scripted"] == pytest.approx(1.0) and refs["random"] < 0.5, refs

@@ -159,9 +159,8 @@ def run(args: argparse.Namespace) -> int:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_qmix.envs.mpe2_versions import is_simple_spread
     from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
-    from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return
+    from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return, scripted_reference
     from sb3_qmix.experiments.tensorboard import TENSORBOARD_MISSING, tensorboard_available
     from sb3_qmix.planners import RandomPlanner
 
@@ -218,10 +217,9 @@ def run(args: argparse.Namespace) -> int:
         return mean_return(policy, make_eval_env(config), episodes)
 
     rows = [("QMIX", *score(model)), ("uniform random", *score(RandomPlanner(config.seed)))]
-    if is_simple_spread(config.env):
-        from sb3_qmix.planners import HungarianPlanner
-
-        rows.append(("Hungarian scripted (velocity lead)", *score(HungarianPlanner(velocity_lead=True))))
+    scripted = scripted_reference(config.env)
+    if scripted is not None:  # the Hungarian policy on simple_spread, the grid experts on RWARE and LBF
+        rows.append((scripted[0], *score(scripted[1])))
     steps = config.total_timesteps
     print(f"\nTrained {steps} steps in {seconds:.0f} s ({steps / seconds:.0f} steps/s)")
     if expert is not None:

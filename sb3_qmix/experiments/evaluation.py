@@ -219,8 +219,28 @@ def _format(row: dict[str, float]) -> dict[str, str]:
     return {k: (str(int(v)) if k in ("timesteps", "n_queries") else f"{v:.6g}") for k, v in row.items() if k in CSV_COLUMNS}
 
 
+def scripted_reference(env: str) -> tuple[str, Any] | None:
+    """The scripted policy a run on ``env`` is compared with, where one fits.
+
+    :param env: env name.
+    :return: ``(its name, the planner)``: the Hungarian policy with a velocity lead on simple_spread,
+        the grid experts on RWARE and LBF; ``None`` elsewhere.
+    """
+    from sb3_qmix.envs.mpe2_versions import is_simple_spread
+    from sb3_qmix.planners import HungarianPlanner, LbfPlanner, RwarePlanner
+
+    if is_simple_spread(env):
+        return "Hungarian scripted (velocity lead)", HungarianPlanner(velocity_lead=True)
+    family = env.rpartition(":")[0].split(".")[0]
+    if family == "rware":
+        return "RwarePlanner (the grid expert)", RwarePlanner()
+    if family == "lbforaging":
+        return "LbfPlanner (the grid expert)", LbfPlanner()
+    return None
+
+
 def reference_returns(env: str, env_kwargs: dict[str, Any] | None, n_eval_episodes: int, seed: int) -> dict[str, float | None]:
-    """Team returns of a uniformly random and (for simple_spread) the Hungarian scripted policy.
+    """Team returns of a uniformly random and the scripted policy (:func:`scripted_reference`, where one fits).
 
     Measured like the evaluation curve: one PettingZoo env seeded with ``seed``, ``n_eval_episodes``
     episodes. They anchor "steps to 90% of the random-to-scripted gap" in the results table.
@@ -232,10 +252,10 @@ def reference_returns(env: str, env_kwargs: dict[str, Any] | None, n_eval_episod
     :return: ``{"random": R, "scripted": S}`` (``scripted`` is ``None`` where no scripted policy fits).
     """
     from sb3_qmix.envs.make import make_ma_vec_env
-    from sb3_qmix.planners import HungarianPlanner, RandomPlanner
+    from sb3_qmix.planners import RandomPlanner
 
     def score(policy: Any) -> float:
-        vec = make_ma_vec_env(env, n_envs=1, seed=seed, env_kwargs=env_kwargs or None)
+        vec = make_ma_vec_env(env, n_envs=1, seed=seed, env_kwargs=env_kwargs or None, vectorized=False)
         try:
             mean, _ = mean_return(policy, vec, n_eval_episodes)
         finally:
@@ -243,6 +263,7 @@ def reference_returns(env: str, env_kwargs: dict[str, Any] | None, n_eval_episod
         return float(mean)
 
     out: dict[str, float | None] = {"random": score(RandomPlanner(0)), "scripted": None}
-    if env.startswith("simple_spread"):
-        out["scripted"] = score(HungarianPlanner(velocity_lead=True))
+    scripted = scripted_reference(env)
+    if scripted is not None:
+        out["scripted"] = score(scripted[1])
     return out

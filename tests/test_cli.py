@@ -165,12 +165,19 @@ def test_eval_of_a_model_that_does_not_record_its_env_says_what_the_model_has(tm
     pytest.importorskip("lbforaging")
     from sb3_qmix import QMIX
 
-    path = tmp_path / "lbf.zip"  # saved through the Python API: no config.yaml beside it
-    QMIX("MlpPolicy", "lbforaging:Foraging-8x8-2p-2f-coop-v3", policy_kwargs=dict(hidden_dim=8)).save(path)
+    from sb3_qmix.envs import make_ma_vec_env
+
+    lbf = "lbforaging:Foraging-8x8-2p-2f-coop-v3"
+    path = tmp_path / "lbf.zip"  # saved through the Python API from a built env: no config.yaml, no env name
+    QMIX("MlpPolicy", make_ma_vec_env(lbf), policy_kwargs=dict(hidden_dim=8)).save(path)
     assert main(["eval", str(path)]) == 2
     err = capsys.readouterr().err
     assert "simple_spread_v3 is only the default" in err and "--env as in training" in err
     assert "the model has 2 agents" in err and "6 actions" in err
+    named = tmp_path / "named.zip"  # built from the env's name: the model records it, and eval finds it
+    QMIX("MlpPolicy", lbf, policy_kwargs=dict(hidden_dim=8)).save(named)
+    assert main(["eval", str(named), "--episodes", "2"]) == 0
+    assert f"env {lbf} (from the model)" in capsys.readouterr().out
 
 
 def test_collect_then_finetune_from_the_command_line(tmp_path):

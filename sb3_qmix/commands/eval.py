@@ -16,7 +16,8 @@ RUN_CONFIG = "config.yaml"  # the config the benchmark runner keeps next to each
 def saved_env(model_path: str) -> tuple[str, dict[str, Any], str] | None:
     """The env a model was trained on, read from the run's ``config.yaml`` next to it.
 
-    A saved QMIX model does not record its env; the benchmark runner's run folders do.
+    Models built from an env name record it themselves (``QMIX.env_name``), which eval reads when
+    there is no such file; the benchmark runner's run folders have one.
 
     :param model_path: the model.zip.
     :return: ``(env name, env kwargs, config path)``, or ``None`` without such a file.
@@ -121,7 +122,8 @@ def _load_model(path: str) -> Any:
 
 
 def _make_env(args: argparse.Namespace, model: Any) -> tuple[Any, str, dict[str, Any]]:
-    """The evaluation env: ``--env``, else the run's ``config.yaml``, else the default; checked against the model.
+    """The evaluation env: ``--env``, else the run's ``config.yaml``, else the env the model recorded, else the
+    default; checked against the model.
 
     :return: the env (one slot), its name and kwargs.
     """
@@ -132,6 +134,9 @@ def _make_env(args: argparse.Namespace, model: Any) -> tuple[Any, str, dict[str,
     n_agents, obs_dim = (int(n) for n in obs_space["obs"].shape)
     n_actions = int(obs_space["action_mask"].shape[1])
     saved = saved_env(args.model) if args.env is None else None
+    recorded = getattr(model, "env_name", None)  # QMIX(env=name) records it in the model since issue 22
+    if saved is None and args.env is None and isinstance(recorded, str):
+        saved = (recorded, dict(getattr(model, "env_kwargs", None) or {}), "the model")
     env_name, env_kwargs = (saved[0], saved[1]) if saved else (args.env or DEFAULT_ENV, {})
     if saved:
         print(f"env {env_name}{f' {env_kwargs}' if env_kwargs else ''} (from {saved[2]})")

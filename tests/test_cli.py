@@ -164,7 +164,6 @@ def test_eval_bad_input_exit_codes(ensemble_model, tmp_path, capsys):
 def test_eval_of_a_model_that_does_not_record_its_env_says_what_the_model_has(tmp_path, capsys):
     pytest.importorskip("lbforaging")
     from sb3_qmix import QMIX
-
     from sb3_qmix.envs import make_ma_vec_env
 
     lbf = "lbforaging:Foraging-8x8-2p-2f-coop-v3"

@@ -280,3 +280,8 @@ def test_an_old_mpe2_name_is_one_behaviour_in_configs_and_python():
         env_factory(other)  # Python builds the installed version, with a warning ...
     config = config_from_dict({"env": other, "policy": "MlpPolicy"})  # ... and so does a config (the CLI's path)
     assert config.env == other
+
+
+def test_an_action_gap_gate_needs_no_ensemble(tmp_path):
+    config = load_config(write(tmp_path, "expert: {planner: astar, gate_signal: action_gap}"))
+    assert config.expert.callback_kwargs["gate_signal"] == "action_gap"

@@ -797,3 +797,37 @@ def test_old_margin_names_still_work_with_a_deprecation_warning(tmp_path):
     model.__dict__["expert_margin"] = 0.9  # a model saved before the rename
     model.save(tmp_path / "old.zip")
     assert QMIX.load(tmp_path / "old.zip").margin_loss_weight == 0.9
+
+
+def test_action_gap_is_the_nearest_tie_over_agents():
+    from sb3_qmix.qmix.action_gap import action_gap, near_tie_score
+
+    q = th.tensor([[[1.0, 0.9, 0.0], [2.0, 0.0, 1.0]], [[5.0, 0.0, 0.0], [3.0, 1.0, 2.5]]])
+    mask = th.ones(2, 2, 3, dtype=th.bool)
+    assert action_gap(q, mask).tolist() == pytest.approx([0.1, 0.5])
+    mask[1, 1, 2] = False  # agent 1's runner-up is masked: its gap is to the next one (3 - 1)
+    assert action_gap(q, mask).tolist() == pytest.approx([0.1, 2.0])
+    only = th.zeros(1, 1, 3, dtype=th.bool)
+    only[0, 0, 0] = True
+    assert action_gap(q[:1, :1], only).item() == float("inf") and near_tie_score(th.tensor([float("inf")])).item() == 0.0
+
+
+def test_action_gap_gate_needs_no_ensemble_and_hands_over_the_near_ties():
+    model = qmix(ensemble_size=1, n_envs=4, learning_starts=50)
+    seen = []
+    cb = ExpertExplorationCallback(ConstPlanner(), gate_signal="action_gap", warmup_steps=100, max_query_fraction=1.0)
+    hook = cb._expert_hook
+
+    def spy(obs, actions, uncertainty):
+        seen.append(np.array(uncertainty))
+        return hook(obs, actions, uncertainty)
+
+    cb._expert_hook = spy  # type: ignore[method-assign]
+    model.learn(600, callback=cb)
+    assert cb.n_gated_queries > 0 and model.gate_signal == "ensemble_std", "restored after training"
+    scores = np.concatenate(seen)
+    assert (scores > 0).all() and np.isfinite(scores).all(), "1 / gap of the learner's nearest tie"
+    with pytest.raises(ValueError, match="gate_signal must be one of"):
+        ExpertExplorationCallback(ConstPlanner(), gate_signal="novelty")
+    with pytest.raises(ValueError, match="gate_signal='action_gap'"):
+        qmix(ensemble_size=1).learn(10, callback=ExpertExplorationCallback(ConstPlanner()))

@@ -307,7 +307,8 @@ def config_from_dict(data: Mapping[str, Any], file: str = "<config>") -> Experim
     config.algorithm = _algorithm_block(data, file)
     if data.get("expert") is not None:
         config.expert = _expert_settings(mapping(data["expert"], file, "expert"), file)
-        _check_ensemble_for_expert(config.algorithm, file)
+        if config.expert.callback_kwargs.get("gate_signal", "ensemble_std") == "ensemble_std":
+            _check_ensemble_for_expert(config.algorithm, file)
     config.eval = _settings(EvalSettings, data.get("eval"), file, "eval")
     config.checkpoint = _settings(CheckpointSettings, data.get("checkpoint"), file, "checkpoint")
     if data.get("tune") is not None:  # each search-space key is checked by validating this config with it in place
@@ -423,7 +424,8 @@ def _check_ensemble_for_expert(algorithm: Mapping[str, Any], file: str) -> None:
     if ensemble < 2:
         raise ConfigError(
             f"{file}: an 'expert' needs the model's uncertainty from a mixer ensemble, but algorithm.ensemble_size "
-            f"is {ensemble}. Fix: set 'algorithm: {{ensemble_size: 5}}' (any size >= 2)."
+            f"is {ensemble}. Fix: set 'algorithm: {{ensemble_size: 5}}' (any size >= 2), or gate on the learner's "
+            "near-ties with 'expert: {gate_signal: action_gap}'."
         )
 
 

@@ -19,6 +19,8 @@ from sb3_qmix.expert.recording import ExpertStepRecorder, ObsSlice, Recorder
 from sb3_qmix.expert.schedules import HandOverSchedule
 from sb3_qmix.expert.validation import check_count, check_fraction
 
+GATE_SIGNALS = ("ensemble_std", "action_gap")
+
 
 class ExpertExplorationCallback(BaseCallback):
     """Let an expert planner act while QMIX learns: where the ensemble is unsure, and by schedule.
@@ -86,6 +88,12 @@ class ExpertExplorationCallback(BaseCallback):
         ``log t += adapt_rate * sqrt(n) * (share of the n free envs with u > t - p)`` once per
         vector step (the same noise at 1 or 64 envs), which tracks uncertainties that grow or
         shrink as the ensemble trains (a fixed window quantile lags behind them).
+    :param gate_signal: what the gate reads: ``"ensemble_std"`` (the ensemble's std of ``Q_tot`` at
+        the greedy joint action; needs ``QMIX(ensemble_size>=2)``) or ``"action_gap"`` (``1 / gap``
+        of the learner's nearest tie between an agent's two best actions, in env reward units; no
+        ensemble needed). On LBF the action gap finds the states where the expert pays (ROC-AUC
+        0.80-0.84 against 0.53-0.56 for the ensembles, one seed: :doc:`/guide/expert`); the
+        default stays the ensemble until a full run measures the gain.
     :param target_query_rate: fraction of free env steps the adaptive threshold aims to hand to the expert.
     :param max_query_fraction: hard budget of gated queries, counted from the end of warm-up:
         ``n_gated_queries <= max_query_fraction * (steps since warm-up)`` at every step; the most
@@ -153,6 +161,7 @@ class ExpertExplorationCallback(BaseCallback):
         self,
         planner: Any,
         uncertainty_threshold: float | str = "adaptive",
+        gate_signal: str = "ensemble_std",
         target_query_rate: float = 0.2,
         max_query_fraction: float = 0.25,
         max_queries: int | None = None,
@@ -184,6 +193,13 @@ class ExpertExplorationCallback(BaseCallback):
     ) -> None:
         super().__init__(verbose)
         check_count("plan_horizon", plan_horizon, low=1)
+        if gate_signal not in GATE_SIGNALS:
+            raise ValueError(
+                f"gate_signal must be one of {GATE_SIGNALS}, got {gate_signal!r}. Fix: 'ensemble_std' (the default, "
+                "needs QMIX(ensemble_size>=2)) or 'action_gap' (the learner's own near-ties, no ensemble)."
+            )
+        self.gate_signal = gate_signal
+        self._saved_signal = "ensemble_std"
         check_fraction("advice_fraction", advice_fraction)
         self.caller = PlannerCaller(planner, planner_timeout)
         self.gate = UncertaintyGate(uncertainty_threshold, target_query_rate, int(plan_horizon), window, adapt_rate)
@@ -255,10 +271,11 @@ class ExpertExplorationCallback(BaseCallback):
             raise TypeError(
                 f"ExpertExplorationCallback works with sb3_qmix.QMIX, got {type(model).__name__}. Fix: train a QMIX model."
             )
-        if getattr(model, "ensemble", None) is None:
+        if self.gate_signal == "ensemble_std" and getattr(model, "ensemble", None) is None:
             raise ValueError(
                 "ExpertExplorationCallback needs the model's uncertainty, which comes from an ensemble. "
-                "Fix: build the model with QMIX(..., ensemble_size=5) (any size >= 2)."
+                "Fix: build the model with QMIX(..., ensemble_size=5) (any size >= 2), or gate on the learner's "
+                "own near-ties with ExpertExplorationCallback(..., gate_signal='action_gap')."
             )
         if model.expert_hook is not None and model.expert_hook != self._expert_hook:
             raise ValueError(
@@ -266,6 +283,8 @@ class ExpertExplorationCallback(BaseCallback):
                 "Fix: use one ExpertExplorationCallback per learn() call."
             )
         model.expert_hook = self._expert_hook
+        self._saved_signal = getattr(model, "gate_signal", "ensemble_std")
+        model.gate_signal = self.gate_signal
         self.demonstrations.install(model)
         if self.seed is None and model.seed is not None:
             self._rng = np.random.default_rng(model.seed)
@@ -296,6 +315,7 @@ class ExpertExplorationCallback(BaseCallback):
         model: Any = self.model
         if model.expert_hook == self._expert_hook:
             model.expert_hook = None
+            model.gate_signal = self._saved_signal
         self.demonstrations.restore(model)
         model.replay_buffer.discard_pending()  # a step cut short by another callback is never stored
         self.recorder.close()

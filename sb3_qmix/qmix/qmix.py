@@ -32,6 +32,7 @@ from sb3_qmix.common.buffers import EpisodeReplayBuffer
 from sb3_qmix.deprecation import UNSET, renamed
 from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.make import env_from_name
+from sb3_qmix.qmix.action_gap import action_gap, near_tie_score
 from sb3_qmix.qmix.agent_dicts import check_team_shape, from_agent_dict
 from sb3_qmix.qmix.ensemble import MixerEnsemble
 from sb3_qmix.qmix.ensemble_training import build_ensemble, ensemble_std, train_ensemble_step
@@ -258,6 +259,9 @@ class QMIX(OffPolicyAlgorithm):
         self.ensemble: MixerEnsemble | HeadEnsemble | None = None
         # Called at every acting step while learning (see _sample_action); None: the agent acts alone.
         self.expert_hook: ExpertHook | None = None
+        #: what ``last_uncertainty`` measures: ``"ensemble_std"`` (the ensemble's std of Q_tot) or
+        #: ``"action_gap"`` (``1 / gap`` of the learner's nearest tie; no ensemble needed)
+        self.gate_signal = "ensemble_std"
         self.last_uncertainty: np.ndarray | None = None  # (n_envs,) ensemble std at the last acting step
         self.max_episode_length = max_episode_length
         for name, value, low in (("sequence_length", sequence_length, 1), ("burn_in", burn_in, 0)):
@@ -455,7 +459,11 @@ class QMIX(OffPolicyAlgorithm):
         obs, mask = self._obs_tensors(self._last_obs)
         with th.no_grad():
             actions, self._hidden, q, features = self.policy.act_with_features(obs, mask, self._hidden, epsilon)
-            if self.ensemble is not None:
+            if getattr(self, "gate_signal", "ensemble_std") == "action_gap":  # (set by ExpertExplorationCallback)
+                gap = action_gap(q, mask) * self._q_unit()  # env reward units, as the ensemble's std
+                self.last_uncertainty = near_tie_score(gap).cpu().numpy().astype(np.float32)
+                self.logger.record_mean("expert/uncertainty_mean", float(self.last_uncertainty.mean()))
+            elif self.ensemble is not None:
                 self.last_uncertainty = self._uncertainty_from(q, features, mask, self._last_obs["state"])
                 self.logger.record_mean("expert/uncertainty_mean", float(self.last_uncertainty.mean()))
         actions_np = actions.cpu().numpy()

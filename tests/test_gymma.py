@@ -341,10 +341,15 @@ def test_eval_renders_rware_from_the_run_config_with_the_rware_expert(rgb_render
     _check_gif(out, gif, RWARE, {"max_steps": 30})
 
 
-def test_eval_without_env_or_run_config_and_with_a_planner_for_another_env(lbf_model, capsys):
+def test_eval_without_env_or_run_config_and_with_a_planner_for_another_env(lbf_model, tmp_path, capsys):
     from sb3_qmix.cli import main
 
-    assert main(["eval", lbf_model]) == 2  # simple_spread_v3, the default, does not fit
+    assert main(["eval", lbf_model, "--episodes", "1"]) == 0, "a model built by name records its env"
+    assert f"env {LBF} (from the model)" in capsys.readouterr().out
+    unnamed = QMIX.load(lbf_model)
+    unnamed.env_name = None  # as a model built from a ready env
+    unnamed.save(tmp_path / "unnamed.zip")
+    assert main(["eval", str(tmp_path / "unnamed.zip")]) == 2  # simple_spread_v3, the default, does not fit
     err = capsys.readouterr().err
     assert "--env as in training" in err and "no config.yaml next to it" in err
     for expert, hint in (("rware", "RwarePlanner needs a RwareTask"), ("astar", "grid planner")):

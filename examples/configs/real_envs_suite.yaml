@@ -12,3 +12,13 @@ experiments:
   - config: rware_qmix.yaml
   - config: rware_qmix_expert.yaml
   - config: rware_control_random.yaml
+  # RWARE tiny 4ag (issue 19): the same three arms with four robots
+  - name: rware4_qmix
+    config: rware_qmix.yaml
+    overrides: {env: "rware:rware-tiny-4ag-v2"}
+  - name: rware4_qmix_expert
+    config: rware_qmix_expert.yaml
+    overrides: {env: "rware:rware-tiny-4ag-v2"}
+  - name: rware4_control_random
+    config: rware_control_random.yaml
+    overrides: {env: "rware:rware-tiny-4ag-v2"}

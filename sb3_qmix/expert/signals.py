@@ -142,18 +142,16 @@ def greedy_value_and_gap(model: th.nn.Module, observation: dict[str, np.ndarray]
         smallest over agents of the gap between its best and second-best available utility
         (``inf`` for an agent with one action), both ``(n_envs,)``.
     """
+    from sb3_qmix.qmix.action_gap import action_gap
     from sb3_qmix.qmix.policies import MASKED_Q
 
     obs, mask = model._obs_tensors(observation)
     state = th.as_tensor(np.asarray(observation["state"], dtype=np.float32), device=model.device)
     with th.no_grad():
         _, _, q, _ = model.policy.act_with_features(obs, mask, model._hidden_from(None, obs.shape[0]))
-        masked = q.masked_fill(~mask, MASKED_Q)
-        top2 = masked.topk(2, dim=-1).values  # (B, N, 2)
-        value = model.policy.mixer(top2[..., 0], state)
-        gap = th.where(top2[..., 1] <= MASKED_Q / 2, th.full_like(top2[..., 0], float("inf")), top2[..., 0] - top2[..., 1])
+        value = model.policy.mixer(q.masked_fill(~mask, MASKED_Q).amax(dim=-1), state)
         unit = model._q_unit()
-        return value.cpu().numpy() * unit, gap.amin(dim=-1).cpu().numpy() * unit
+        return value.cpu().numpy() * unit, action_gap(q, mask).cpu().numpy() * unit
 
 
 def lbf_cells(state: np.ndarray, n_agents: int) -> tuple[tuple[tuple[int, int], ...], tuple[tuple[int, int], ...]]:

@@ -25,7 +25,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
         "result.json are skipped, unfinished ones restart from their last checkpoint. Then: sb3-qmix plot RUNS_DIR.",
     )
     parser.add_argument("suite", metavar="SUITE.yaml", help="suite file (see examples/configs/paper_suite.yaml)")
-    parser.add_argument("--seeds", type=int, default=None, help="run seeds 0..N-1 (default: the suite's 'seeds')")
+    parser.add_argument(
+        "--seeds", type=_seed_count_or_list, default=None,
+        help="N: run seeds 0..N-1; or a comma list such as 1,2 (one seed: 2,) (default: the suite's 'seeds')",
+    )  # fmt: skip
     parser.add_argument(
         "--workers", type=int, default=None,
         help="runs at once: local processes (default 1: in this process), or with --launcher ray the most Ray "
@@ -50,6 +53,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     return parser
 
 
+def _seed_count_or_list(text: str) -> int | list[int]:
+    """``--seeds``: a count (``3``: seeds 0..2) or a comma list (``1,2``, or ``2,`` for seed 2 alone); the suite's
+    rules check the values."""
+    try:
+        return [int(part) for part in text.split(",") if part.strip()] if "," in text else int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a count such as 3 or a list such as 1,2, got {text!r}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Run the suite.
 
@@ -65,8 +77,8 @@ def _run(args: argparse.Namespace) -> int:
     from sb3_qmix.experiments.runner import plan_jobs, run_status, run_suite
     from sb3_qmix.experiments.suite import load_suite
 
-    if (args.workers is not None and args.workers < 1) or (args.seeds is not None and args.seeds < 1):
-        raise ValueError("--workers and --seeds must be >= 1")
+    if args.workers is not None and args.workers < 1:
+        raise ValueError("--workers must be >= 1")
     suite = load_suite(args.suite, seeds=args.seeds)
     runs_dir = Path(args.runs_dir) if args.runs_dir else Path("runs") / Path(args.suite).stem
     if args.dry_run:

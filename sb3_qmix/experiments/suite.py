@@ -66,11 +66,11 @@ def _seeds(value: Any, file: str) -> list[int]:
     raise ConfigError(f"{file}: 'seeds' must be a count (e.g. 5) or a list of seeds >= 0 (e.g. [0, 1, 2]), got {value!r}.")
 
 
-def load_suite(path: str | os.PathLike[str], seeds: int | None = None) -> Suite:
+def load_suite(path: str | os.PathLike[str], seeds: int | list[int] | None = None) -> Suite:
     """Load a suite file and validate every experiment config it lists.
 
     :param path: the suite YAML.
-    :param seeds: a seed count that replaces the suite's ``seeds`` (seeds ``0..seeds-1``).
+    :param seeds: replaces the suite's ``seeds``: a count (seeds ``0..seeds-1``) or a list of seeds.
     :return: the suite.
     :raises ConfigError: naming the file and the bad key (a config's own errors name that config).
     """

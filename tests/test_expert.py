@@ -831,3 +831,29 @@ def test_action_gap_gate_needs_no_ensemble_and_hands_over_the_near_ties():
         ExpertExplorationCallback(ConstPlanner(), gate_signal="novelty")
     with pytest.raises(ValueError, match="gate_signal='action_gap'"):
         qmix(ensemble_size=1).learn(10, callback=ExpertExplorationCallback(ConstPlanner()))
+
+
+def test_random_gate_is_a_blind_control_at_the_same_rate():
+    # The control for "the gate aims": the same adaptive threshold and budget, fed uniform scores.
+    def run(seed):
+        model = qmix(ensemble_size=1, n_envs=4, learning_starts=50, seed=0)
+        cb = ExpertExplorationCallback(
+            ConstPlanner(), gate_signal="random", warmup_steps=200, plan_horizon=1, seed=seed
+        )
+        picked = []
+        hook = cb._expert_hook
+
+        def spy(obs, actions, uncertainty):
+            executed, used = hook(obs, actions, uncertainty)
+            if model.num_timesteps >= 200:
+                picked.append(used.copy())
+            return executed, used
+
+        cb._expert_hook = spy  # type: ignore[method-assign]
+        model.learn(3_000, callback=cb)
+        return np.concatenate(picked)
+
+    first, again, other = run(1), run(1), run(2)
+    assert 0.12 < first.mean() < 0.28, f"about target_query_rate=0.2 of the free steps, got {first.mean():.3f}"
+    assert np.array_equal(first, again), "seeded: the same steps"
+    assert not np.array_equal(first, other), "another seed picks other steps"

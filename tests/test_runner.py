@@ -151,6 +151,22 @@ def test_benchmark_bad_input_exit_codes(tmp_path, capsys):
     assert "tiny seed 1: new" in capsys.readouterr().out and not (tmp_path / "r").exists()
 
 
+def test_benchmark_seeds_take_a_count_or_a_list(tmp_path, capsys):
+    suite_path = make_suite(tmp_path)
+    runs = ["--dry-run", "--runs-dir", str(tmp_path / "r"), "--experiments", "tiny"]
+    assert main(["benchmark", str(suite_path), "--seeds", "3", *runs]) == 0
+    assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()] == [f"tiny seed {s}" for s in (0, 1, 2)]
+    assert main(["benchmark", str(suite_path), "--seeds", "4,2", *runs]) == 0
+    assert [line.split(":")[0] for line in capsys.readouterr().out.splitlines()] == ["tiny seed 4", "tiny seed 2"]
+    assert main(["benchmark", str(suite_path), "--seeds", "7,", *runs]) == 0
+    assert capsys.readouterr().out.startswith("tiny seed 7: new")
+    assert main(["benchmark", str(suite_path), "--seeds", "1,1", *runs]) == 2
+    assert "lists a seed twice" in capsys.readouterr().err
+    with pytest.raises(SystemExit):  # argparse: a usage error, exit 2
+        main(["benchmark", str(suite_path), "--seeds", "two", *runs])
+    assert "expected a count such as 3 or a list such as 1,2" in capsys.readouterr().err
+
+
 @pytest.mark.slow  # two interpreter starts and a kill: ~20 s
 def test_killed_benchmark_process_restarts_from_its_last_checkpoint(tmp_path):
     suite_path = make_suite(tmp_path, steps=6000, checkpoint=400, seeds=1)

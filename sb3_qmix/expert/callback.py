@@ -19,7 +19,7 @@ from sb3_qmix.expert.recording import ExpertStepRecorder, ObsSlice, Recorder
 from sb3_qmix.expert.schedules import HandOverSchedule
 from sb3_qmix.expert.validation import check_count, check_fraction
 
-GATE_SIGNALS = ("ensemble_std", "action_gap")
+GATE_SIGNALS = ("ensemble_std", "action_gap", "random")
 
 
 class ExpertExplorationCallback(BaseCallback):
@@ -93,7 +93,9 @@ class ExpertExplorationCallback(BaseCallback):
         of the learner's nearest tie between an agent's two best actions, in env reward units; no
         ensemble needed). On LBF the action gap finds the states where the expert pays (ROC-AUC
         0.80-0.84 against 0.53-0.56 for the ensembles, one seed: :doc:`/guide/expert`); the
-        default stays the ensemble until a full run measures the gain.
+        default stays the ensemble until a full run measures the gain. ``"random"``: a control, the
+        same gate and budget handed to steps drawn uniformly at random (a fresh uniform score per
+        env step, so the adaptive threshold picks ``target_query_rate`` of the free steps blindly).
     :param target_query_rate: fraction of free env steps the adaptive threshold aims to hand to the expert.
     :param max_query_fraction: hard budget of gated queries, counted from the end of warm-up:
         ``n_gated_queries <= max_query_fraction * (steps since warm-up)`` at every step; the most
@@ -196,7 +198,8 @@ class ExpertExplorationCallback(BaseCallback):
         if gate_signal not in GATE_SIGNALS:
             raise ValueError(
                 f"gate_signal must be one of {GATE_SIGNALS}, got {gate_signal!r}. Fix: 'ensemble_std' (the default, "
-                "needs QMIX(ensemble_size>=2)) or 'action_gap' (the learner's own near-ties, no ensemble)."
+                "needs QMIX(ensemble_size>=2)), 'action_gap' (the learner's own near-ties, no ensemble) or 'random' "
+                "(a control: the same budget on steps drawn at random)."
             )
         self.gate_signal = gate_signal
         self._saved_signal = "ensemble_std"
@@ -229,6 +232,8 @@ class ExpertExplorationCallback(BaseCallback):
         self.threshold = math.inf
         self._plan_left: np.ndarray | None = None  # (n_envs,) gated expert steps still promised after this one
         self._rng = np.random.default_rng(seed)
+        # The random gate's own stream, so that the other draws (advice, schedules) are the same as in a gated arm.
+        self._gate_rng = np.random.default_rng([0 if seed is None else seed, 1])
 
     # ------------------------------------------------------------------ read-only views of the parts
     @property
@@ -288,6 +293,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.demonstrations.install(model)
         if self.seed is None and model.seed is not None:
             self._rng = np.random.default_rng(model.seed)
+            self._gate_rng = np.random.default_rng([model.seed, 1])
         self._reset_envs(model.n_envs)
         self.caller.start()
         self.recorder.open()
@@ -399,6 +405,8 @@ class ExpertExplorationCallback(BaseCallback):
             self._reset_envs(n_envs)
         assert self._plan_left is not None
         self.n_steps += n_envs
+        if self.gate_signal == "random":
+            uncertainty = self._gate_rng.random(n_envs)
         uncertainty = np.asarray(uncertainty, dtype=np.float64)
         model: Any = self.model
         empty = np.zeros(0, dtype=np.int64)

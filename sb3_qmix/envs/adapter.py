@@ -182,7 +182,8 @@ class ParallelEnvAdapter(gym.Env):
             if not isinstance(act_space, spaces.Discrete):
                 raise ValueError(
                     f"Agent {agent!r} has a {type(act_space).__name__} action space; QMIX needs Discrete actions. "
-                    "Fix: build the env with discrete actions (for MPE: `continuous_actions=False`)."
+                    "Fix: build the env with discrete actions (for MPE: `continuous_actions=False`; for rware: "
+                    "`msg_bits=0`, as its messages make the actions MultiDiscrete)."
                 )
             self._n_actions.append(int(act_space.n))
             obs_space = parallel_env.observation_space(agent)

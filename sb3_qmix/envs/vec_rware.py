@@ -13,22 +13,17 @@ messages, custom layouts, rendering) are refused by :func:`rware_port_problem`.
 
 from __future__ import annotations
 
-import numbers
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int
 from sb3_qmix.envs.entities import find_entity_layout
 from sb3_qmix.envs.grid_states import RWARE_HEADER, RWARE_LAYERS, RWARE_PER_AGENT, rware_state_dim
 from sb3_qmix.envs.rware_moves import resolve_moves
-
-_DictObs = dict[str, np.ndarray]
-_StepReturn = tuple[_DictObs, np.ndarray, np.ndarray, list[dict[str, Any]]]
 
 __all__ = ["VecRware", "rware_port_kwargs", "rware_port_problem"]
 
@@ -61,10 +56,6 @@ _DEFAULTS: dict[str, Any] = {
 }
 # Accepted and without effect on flattened observations (or on a gymnasium.make call).
 _IGNORED = ("image_observation_layers", "image_observation_directional", "disable_env_checker")
-
-
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
 def _enum_name(value: Any, enum_name: str, names_ok: bool) -> str | None:
@@ -101,14 +92,14 @@ def rware_port_problem(kwargs: Mapping[str, Any], names_ok: bool = False) -> str
     if _enum_name(reward, "RewardType", names_ok or "reward_type" not in kwargs) not in _REWARD_NAMES:
         return f"reward_type={reward!r} is not a member of rware's RewardType"
     for name in ("shelf_columns", "column_height", "shelf_rows", "n_agents", "request_queue_size"):
-        if not _is_int(kw[name]) or kw[name] < (0 if name == "request_queue_size" else 1):
+        if not is_int(kw[name]) or kw[name] < (0 if name == "request_queue_size" else 1):
             return f"{name}={kw[name]!r} must be a positive integer"
     if kw["shelf_columns"] % 2 != 1:
         return f"shelf_columns={kw['shelf_columns']} must be odd (rware asserts it)"
-    if not _is_int(kw["sensor_range"]) or kw["sensor_range"] < 0:
+    if not is_int(kw["sensor_range"]) or kw["sensor_range"] < 0:
         return f"sensor_range={kw['sensor_range']!r} must be a non-negative integer"
     for name in ("max_steps", "max_inactivity_steps"):
-        if kw[name] is not None and (not _is_int(kw[name]) or kw[name] < 0):
+        if kw[name] is not None and (not is_int(kw[name]) or kw[name] < 0):
             return f"{name}={kw[name]!r} must be None or a non-negative integer"
     if not isinstance(kw["normalised_coordinates"], (bool, np.bool_)):
         return f"normalised_coordinates={kw['normalised_coordinates']!r} must be a bool"
@@ -135,7 +126,7 @@ def rware_port_kwargs(gym_id: str, env_kwargs: Mapping[str, Any] | None = None) 
     return {**dict(spec.kwargs), **dict(env_kwargs or {})}
 
 
-class VecRware(VecEnv):
+class VecRware(BatchedVecEnv):
     """``n_envs`` RWARE warehouses (rware 2.0, flattened observations) stepped as one numpy batch.
 
     Spaces (identical to ``ParallelEnvAdapter`` around ``GymmaParallelEnv(gymnasium.make(id))``),
@@ -181,7 +172,11 @@ class VecRware(VecEnv):
     :raises ValueError: for a variant the port does not cover (use ``vectorized=False``).
     """
 
-    render_mode: str | None = None
+    actions_fix = "pass 0 (noop), 1 (forward), 2 (left), 3 (right) or 4 (toggle load)."
+    render_fix = (
+        "build the original env to look at episodes, e.g. "
+        "make_ma_vec_env('rware:rware-tiny-2ag-v2', vectorized=False, env_kwargs=dict(render_mode='rgb_array'))."
+    )
 
     def __init__(
         self,
@@ -204,15 +199,14 @@ class VecRware(VecEnv):
         gym_id: str | None = None,
         **kwargs: Any,
     ) -> None:
-        if not _is_int(n_envs) or n_envs < 1:
+        if not is_int(n_envs) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
         if reward_aggregation not in ("sum", "mean"):
             raise ValueError(
                 f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
                 "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
             )
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
+        self._check_seed(seed)
         given = dict(
             shelf_columns=shelf_columns, column_height=column_height, shelf_rows=shelf_rows, n_agents=n_agents,
             msg_bits=msg_bits, sensor_range=sensor_range, request_queue_size=request_queue_size,
@@ -269,13 +263,11 @@ class VecRware(VecEnv):
                 "action_mask": spaces.MultiBinary((n, _N_ACTIONS)),
             }
         )
-        self.render_mode = None
-        super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n))
+        super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n), seed)
         self.metadata = {**self.metadata, "name": "rware", "gym_id": gym_id}
         self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
 
         E = self.num_envs
-        self._rngs = [seeding.np_random(None if seed is None else seed + i)[0] for i in range(E)]
         # Grids padded by the sensor range, flattened per world: cell (x, y) is (y + r) * Wp + x + r.
         self._Hp, self._Wp = H + 2 * r, W + 2 * r
         self._cells = self._Hp * self._Wp
@@ -299,7 +291,6 @@ class VecRware(VecEnv):
         self._requested = np.zeros((E, S + 1), dtype=bool)  # column 0 stays False
         self._steps = np.zeros(E, dtype=np.int64)
         self._inactive = np.zeros(E, dtype=np.int64)
-        self._actions: np.ndarray | None = None
         self._mask = np.ones((E, n, _N_ACTIONS), dtype=np.int8)
         # Constant parts of the global state.
         self._state_const = np.zeros(self.state_dim, dtype=np.float32)
@@ -354,7 +345,7 @@ class VecRware(VecEnv):
         self._shelf_grid[rows, self._cell(self._shelf_x[idx, 1:], self._shelf_y[idx, 1:])] = np.arange(1, S + 1)
         self._agent_grid[rows, self._cell(self._x[idx], self._y[idx])] = np.arange(1, self.n_agents + 1)
 
-    def _observe(self) -> _DictObs:
+    def _observe(self) -> DictObs:
         """The observation batch of the current state.
 
         :return: ``{"obs": (E, n, obs_dim), "state": (E, state_dim), "action_mask": (E, n, 5)}``.
@@ -497,159 +488,24 @@ class VecRware(VecEnv):
         return done
 
     # ------------------------------------------------------------------ VecEnv API
-    def reset(self) -> _DictObs:
-        """Reset every world, using the seeds set by :meth:`seed` (once) where given.
-
-        Options set with ``set_options`` are ignored (rware's reset ignores them too).
-
-        :return: the observation batch (dict of arrays with a leading ``n_envs`` axis).
-        """
-        for e, s in enumerate(self._seeds):
-            if s is not None:
-                self._rngs[e] = seeding.np_random(int(s))[0]
-        self._reset_worlds(np.arange(self.num_envs))
-        self._reset_seeds()
-        self._reset_options()
-        self.reset_infos = [{} for _ in range(self.num_envs)]
-        return self._observe()
-
-    def step_async(self, actions: np.ndarray) -> None:
-        """Store the joint actions for :meth:`step_wait`.
-
-        :param actions: ``(n_envs, n_agents)`` (or ``(n_envs * n_agents,)``) integers in ``[0, 5)``.
-        """
-        a = np.asarray(actions)
-        if a.size != self.num_envs * self.n_agents:
-            raise ValueError(
-                f"Expected {self.num_envs} x {self.n_agents} actions (n_envs x n_agents), got shape {a.shape}. "
-                "Fix: pass one MultiDiscrete action of length n_agents per env."
-            )
-        a = a.reshape(self.num_envs, self.n_agents)
-        if a.dtype.kind not in "iu" and not np.array_equal(a, np.round(a)):
-            raise ValueError("Actions must be integers in [0, 5). Fix: pass integer action indices.")
-        a = a.astype(np.int64)
-        if a.min() < 0 or a.max() >= _N_ACTIONS:
-            raise ValueError(
-                f"Actions must be in [0, {_N_ACTIONS}), got values in [{a.min()}, {a.max()}]. "
-                "Fix: pass 0 (noop), 1 (forward), 2 (left), 3 (right) or 4 (toggle load)."
-            )
-        self._actions = a
-
-    def step_wait(self) -> _StepReturn:
+    def step_wait(self) -> DictStepReturn:
         """Step every world with the stored actions, auto-resetting finished ones.
 
         :return: observations (dict batch), rewards ``(n_envs,)`` float32, dones ``(n_envs,)`` bool,
             infos (``agent_rewards`` ``(n_agents,)`` float32 and ``TimeLimit.truncated``; finished worlds
             also get ``terminal_observation``).
         """
-        if self._actions is None:
-            raise RuntimeError("step_wait() called without step_async(). Fix: call step(actions) or step_async first.")
-        agent_rewards = self._simulate(self._actions).astype(np.float32)
-        self._actions = None
+        agent_rewards = self._simulate(self._pending_actions()).astype(np.float32)
         team = agent_rewards.sum(axis=1)
         if self.reward_aggregation == "mean":
             team /= self.n_agents
         dones = self._done()
         obs = self._observe()
-        infos: list[dict[str, Any]] = [
-            {"agent_rewards": agent_rewards[e], "TimeLimit.truncated": False} for e in range(self.num_envs)
+        infos: list[dict[str, Any]] = [  # rware's only episode ends are its limits: truncations
+            {"agent_rewards": agent_rewards[e], "TimeLimit.truncated": bool(dones[e])} for e in range(self.num_envs)
         ]
-        if dones.any():
-            done_idx = np.flatnonzero(dones)
-            for e in done_idx:
-                infos[e]["TimeLimit.truncated"] = True  # rware's only episode ends are its limits
-                infos[e]["terminal_observation"] = {key: value[e].copy() for key, value in obs.items()}
-            self._reset_worlds(done_idx)
-            obs = self._observe()
+        obs = self._auto_reset(obs, dones, infos)
         return obs, team.astype(np.float32), dones, infos
-
-    def step(self, actions: np.ndarray) -> _StepReturn:
-        """Step every world (``step_async`` then ``step_wait``).
-
-        :param actions: ``(n_envs, n_agents)`` integers in ``[0, 5)``.
-        :return: see :meth:`step_wait`.
-        """
-        self.step_async(actions)
-        return self.step_wait()
-
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Seed world ``i`` with ``seed + i`` at the next :meth:`reset` (SB3 >= 2 semantics).
-
-        :param seed: base seed; ``None`` draws a random one.
-        :return: the per-world seeds.
-        """
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
-        return super().seed(None if seed is None else int(seed))
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        """Rendering is not supported.
-
-        :raises NotImplementedError: always.
-        """
-        raise NotImplementedError(
-            "VecRware does not render. Fix: build the original env to look at episodes, e.g. "
-            "make_ma_vec_env('rware:rware-tiny-2ag-v2', vectorized=False, env_kwargs=dict(render_mode='rgb_array'))."
-        )
-
-    def render(self, mode: str | None = None) -> np.ndarray | None:
-        """Rendering is not supported.
-
-        :param mode: ignored.
-        :raises NotImplementedError: always.
-        """
-        return self.get_images()  # type: ignore[return-value]
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """Read an attribute; all worlds share one object, so the value is repeated per index.
-
-        :param attr_name: attribute name (e.g. ``"n_agents"``, ``"max_episode_length"``).
-        :param indices: worlds to read.
-        :return: one value per index.
-        :raises AttributeError: if the attribute does not exist.
-        """
-        value = getattr(self, attr_name)
-        return [value for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set an attribute; all worlds share it, so ``indices`` must cover every world.
-
-        :param attr_name: attribute name.
-        :param value: new value.
-        :param indices: must be ``None`` or all worlds.
-        """
-        if sorted(self._get_indices(indices)) != list(range(self.num_envs)):
-            raise ValueError(
-                "VecRware worlds share their attributes, so set_attr cannot change a subset of them. "
-                "Fix: call set_attr with indices=None."
-            )
-        setattr(self, attr_name, value)
-
-    def env_method(
-        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
-    ) -> list[Any]:
-        """Call a method of this batched env once; the result is repeated per index.
-
-        :param method_name: method name.
-        :param method_args: positional arguments.
-        :param indices: worlds the caller asks about.
-        :param method_kwargs: keyword arguments.
-        :return: one (shared) result per index.
-        """
-        result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        """No gymnasium wrappers exist inside.
-
-        :param wrapper_class: wrapper type.
-        :param indices: worlds to check.
-        :return: ``False`` per index.
-        """
-        return [False for _ in self._get_indices(indices)]
 
     # ------------------------------------------------------------------ state access
     def get_state(self, env_idx: int) -> dict[str, Any]:
@@ -682,7 +538,7 @@ class VecRware(VecEnv):
         :return: that world's observation (dict without batch axis).
         :raises ValueError: for an unknown key, or robots or shelves sharing a cell.
         """
-        if not _is_int(env_idx) or not 0 <= env_idx < self.num_envs:
+        if not is_int(env_idx) or not 0 <= env_idx < self.num_envs:
             raise ValueError(f"env_idx must be in [0, {self.num_envs}), got {env_idx!r}.")
         e = int(env_idx)
         known = {"x", "y", "direction", "carrying", "has_delivered", "shelf_x", "shelf_y", "request_queue", "steps",

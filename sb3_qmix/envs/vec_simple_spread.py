@@ -16,15 +16,10 @@ import numbers
 from collections.abc import Sequence
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-# Narrower than SB3's VecEnvObs / VecEnvStepReturn: observations are always a dict batch.
-_DictObs = dict[str, np.ndarray]
-_StepReturn = tuple[_DictObs, np.ndarray, np.ndarray, list[dict[str, Any]]]
+from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int
 
 __all__ = ["VecSimpleSpread"]
 
@@ -44,17 +39,13 @@ _DIM_C = 2  # world.dim_c; agents are silent so their comm state is always zeros
 _ACTION_FORCE = _SENSITIVITY * np.array([[0.0, 0.0], [-1.0, 0.0], [1.0, 0.0], [0.0, -1.0], [0.0, 1.0]])
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
 def _is_real(value: Any) -> bool:
     # Through Any: typeshed does not register float as numbers.Real, so an inline isinstance
     # would make mypy treat the rest of __init__ as unreachable.
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
 
-class VecSimpleSpread(VecEnv):
+class VecSimpleSpread(BatchedVecEnv):
     """``n_envs`` copies of mpe2 ``simple_spread_v3`` (discrete actions) stepped as one batch.
 
     Spaces (identical to ``ParallelEnvAdapter`` around
@@ -90,7 +81,11 @@ class VecSimpleSpread(VecEnv):
     :param seed: seed of world 0 (world ``i`` gets ``seed + i``); ``None`` for random seeds.
     """
 
-    render_mode: str | None = None
+    actions_fix = "pass discrete actions 0 (no-op), 1 (left), 2 (right), 3 (down), 4 (up)."
+    agents_name = "N"
+    render_fix = (
+        "use DummyVecEnv([ParallelEnvAdapter(simple_spread_v3.parallel_env(render_mode='rgb_array'))]) to look at episodes."
+    )
 
     def __init__(
         self,
@@ -101,16 +96,16 @@ class VecSimpleSpread(VecEnv):
         reward_aggregation: str = "sum",
         seed: int | None = None,
     ) -> None:
-        if not _is_int(n_envs) or n_envs < 1:
+        if not is_int(n_envs) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
-        if not _is_int(N) or N < 1:
+        if not is_int(N) or N < 1:
             raise ValueError(f"N (number of agents and landmarks) must be a positive integer, got {N!r}. Fix: pass e.g. N=3.")
         if not _is_real(local_ratio) or not 0.0 <= float(local_ratio) <= 1.0:
             raise ValueError(
                 f"local_ratio must be a number in [0, 1] (the weight of the local reward), got {local_ratio!r}. "
                 "Fix: pass e.g. local_ratio=0.5."
             )
-        if not _is_int(max_cycles) or max_cycles < 1:
+        if not is_int(max_cycles) or max_cycles < 1:
             raise ValueError(
                 f"max_cycles must be a positive integer (steps per episode), got {max_cycles!r}. Fix: pass e.g. max_cycles=25."
             )
@@ -119,8 +114,7 @@ class VecSimpleSpread(VecEnv):
                 f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
                 "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
             )
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
+        self._check_seed(seed)
 
         n_envs, N = int(n_envs), int(N)
         self.N = N
@@ -149,19 +143,16 @@ class VecSimpleSpread(VecEnv):
             }
         )
         action_space = spaces.MultiDiscrete([_N_ACTIONS] * N)
-        self.render_mode = None  # read by VecEnv.__init__ through get_attr
-        super().__init__(n_envs, observation_space, action_space)
+        super().__init__(n_envs, observation_space, action_space, seed)
         # VecEnv.__init__ replaces `metadata`; the name lets planners find their task adapter (get_task).
         self.metadata = {**self.metadata, "name": "simple_spread_v3"}
 
         E = n_envs
-        self._rngs = [seeding.np_random(None if seed is None else seed + i)[0] for i in range(E)]
         # World state (float64 like mpe2).
         self._agent_pos = np.zeros((E, N, 2))
         self._agent_vel = np.zeros((E, N, 2))
         self._landmark_pos = np.zeros((E, N, 2))
         self._steps = np.zeros(E, dtype=np.int64)
-        self._actions: np.ndarray | None = None
 
         # Pairwise agent geometry of the current positions; computed once per step by
         # _observe() and reused for the next step's contact forces.
@@ -213,7 +204,7 @@ class VecSimpleSpread(VecEnv):
         # inf on the diagonal: zero contact force (0 / inf, logaddexp(0, -inf) = 0), no self-collision.
         self._dist[:, self._diag, self._diag] = np.inf
 
-    def _observe(self) -> dict[str, np.ndarray]:
+    def _observe(self) -> DictObs:
         """Refresh the pair geometry and build a fresh batch of observations.
 
         :return: ``{"obs": (E, N, obs_dim), "state": (E, N * obs_dim), "action_mask": (E, N, 5)}``.
@@ -288,158 +279,20 @@ class VecSimpleSpread(VecEnv):
         # simple_spread agents have no max_speed, so velocities are not clipped.
 
     # ------------------------------------------------------------------ VecEnv API
-    def reset(self) -> _DictObs:
-        """Reset every world, using the seeds set by :meth:`seed` (once) where given.
-
-        Options set with ``set_options`` are ignored (mpe2's reset ignores them too).
-
-        :return: the observation batch (dict of arrays with a leading ``n_envs`` axis).
-        """
-        for e, s in enumerate(self._seeds):
-            if s is not None:
-                self._rngs[e] = seeding.np_random(int(s))[0]
-        self._reset_worlds(np.arange(self.num_envs))
-        self._reset_seeds()
-        self._reset_options()
-        self.reset_infos = [{} for _ in range(self.num_envs)]
-        return self._observe()
-
-    def step_async(self, actions: np.ndarray) -> None:
-        """Store the joint actions for :meth:`step_wait`.
-
-        :param actions: ``(n_envs, N)`` (or ``(n_envs * N,)``) integers in ``[0, 5)``.
-        """
-        a = np.asarray(actions)
-        if a.size != self.num_envs * self.N:
-            raise ValueError(
-                f"Expected {self.num_envs} x {self.N} actions (n_envs x N), got shape {a.shape}. "
-                "Fix: pass one MultiDiscrete action of length N per env."
-            )
-        a = a.reshape(self.num_envs, self.N)
-        if a.dtype.kind not in "iu":
-            if not np.array_equal(a, np.round(a)):
-                raise ValueError("Actions must be integers in [0, 5). Fix: pass integer action indices.")
-            a = a.astype(np.int64)
-        if a.min() < 0 or a.max() >= _N_ACTIONS:
-            raise ValueError(
-                f"Actions must be in [0, {_N_ACTIONS}), got values in [{a.min()}, {a.max()}]. "
-                "Fix: pass discrete actions 0 (no-op), 1 (left), 2 (right), 3 (down), 4 (up)."
-            )
-        self._actions = a
-
-    def step_wait(self) -> _StepReturn:
+    def step_wait(self) -> DictStepReturn:
         """Step every world with the stored actions, auto-resetting finished ones.
 
         :return: observations (dict batch), rewards ``(n_envs,)`` float32, dones ``(n_envs,)`` bool,
             infos (list of dicts; finished worlds get ``terminal_observation`` and ``TimeLimit.truncated``).
         """
-        if self._actions is None:
-            raise RuntimeError("step_wait() called without step_async(). Fix: call step(actions) or step_async first.")
-        self._physics_step(self._actions)
-        self._actions = None
+        self._physics_step(self._pending_actions())
         self._steps += 1
         obs = self._observe()
         rewards = self._rewards()
         dones = self._steps >= self.max_cycles  # mpe2 truncates at max_cycles; it never terminates
-        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": False} for _ in range(self.num_envs)]
-        if dones.any():
-            done_idx = np.flatnonzero(dones)
-            for e in done_idx:
-                infos[e] = {
-                    "TimeLimit.truncated": True,
-                    "terminal_observation": {key: value[e].copy() for key, value in obs.items()},
-                }
-            self._reset_worlds(done_idx)
-            obs = self._observe()
+        infos: list[dict[str, Any]] = [{"TimeLimit.truncated": bool(done)} for done in dones]
+        obs = self._auto_reset(obs, dones, infos)
         return obs, rewards, dones, infos
-
-    def step(self, actions: np.ndarray) -> _StepReturn:
-        """Step every world (``step_async`` then ``step_wait``).
-
-        :param actions: ``(n_envs, N)`` integers in ``[0, 5)``.
-        :return: see :meth:`step_wait`.
-        """
-        self.step_async(actions)
-        return self.step_wait()
-
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Seed world ``i`` with ``seed + i`` at the next :meth:`reset` (SB3 >= 2 semantics).
-
-        :param seed: base seed; ``None`` draws a random one.
-        :return: the per-world seeds.
-        """
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
-        return super().seed(None if seed is None else int(seed))
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        """Rendering is not supported.
-
-        :raises NotImplementedError: always.
-        """
-        raise NotImplementedError(
-            "VecSimpleSpread does not render. Fix: use DummyVecEnv([ParallelEnvAdapter(simple_spread_v3.parallel_env("
-            "render_mode='rgb_array'))]) to look at episodes."
-        )
-
-    def render(self, mode: str | None = None) -> np.ndarray | None:
-        """Rendering is not supported.
-
-        :param mode: ignored.
-        :raises NotImplementedError: always.
-        """
-        return self.get_images()  # type: ignore[return-value]
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """Read an attribute; all worlds share one object, so the value is repeated per index.
-
-        :param attr_name: attribute name (e.g. ``"N"``, ``"render_mode"``, ``"possible_agents"``).
-        :param indices: worlds to read.
-        :return: one value per index.
-        :raises AttributeError: if the attribute does not exist.
-        """
-        value = getattr(self, attr_name)
-        return [value for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set an attribute; all worlds share it, so ``indices`` must cover every world.
-
-        :param attr_name: attribute name.
-        :param value: new value.
-        :param indices: must be ``None`` or all worlds.
-        """
-        if sorted(self._get_indices(indices)) != list(range(self.num_envs)):
-            raise ValueError(
-                "VecSimpleSpread worlds share their attributes, so set_attr cannot change a subset of them. "
-                "Fix: call set_attr with indices=None."
-            )
-        setattr(self, attr_name, value)
-
-    def env_method(
-        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
-    ) -> list[Any]:
-        """Call a method of this batched env once; the result is repeated per index.
-
-        :param method_name: method name.
-        :param method_args: positional arguments.
-        :param indices: worlds the caller asks about.
-        :param method_kwargs: keyword arguments.
-        :return: one (shared) result per index.
-        """
-        result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        """No gymnasium wrappers exist inside.
-
-        :param wrapper_class: wrapper type.
-        :param indices: worlds to check.
-        :return: ``False`` per index.
-        """
-        return [False for _ in self._get_indices(indices)]
 
     # ------------------------------------------------------------------ state access
     def set_state(
@@ -459,13 +312,13 @@ class VecSimpleSpread(VecEnv):
         :param steps: steps already taken in this episode; ``None`` keeps the current count.
         :return: that world's observation (dict without batch axis).
         """
-        if not _is_int(env_idx) or not 0 <= env_idx < self.num_envs:
+        if not is_int(env_idx) or not 0 <= env_idx < self.num_envs:
             raise ValueError(f"env_idx must be in [0, {self.num_envs}), got {env_idx!r}.")
         arrays = {"agent_pos": agent_pos, "agent_vel": agent_vel, "landmark_pos": landmark_pos}
         for name, arr in arrays.items():
             if np.shape(arr) != (self.N, 2):
                 raise ValueError(f"{name} must have shape ({self.N}, 2), got {np.shape(arr)}.")
-        if steps is not None and (not _is_int(steps) or not 0 <= steps < self.max_cycles):
+        if steps is not None and (not is_int(steps) or not 0 <= steps < self.max_cycles):
             raise ValueError(f"steps must be in [0, max_cycles={self.max_cycles}), got {steps!r}.")
         self._agent_pos[env_idx] = agent_pos
         self._agent_vel[env_idx] = agent_vel

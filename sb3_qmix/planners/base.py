@@ -61,14 +61,16 @@ class BasePlanner(ABC):
     ``action_mask`` (n_envs, n_agents, n_actions)) or one env's Dict without the batch axis. The
     base class handles batching and the mask; subclasses implement :meth:`_plan` on the batched
     entry they read (:attr:`reads`: the agents' observations, or the global state for the grid
-    planners, see :class:`~sb3_qmix.planners.grid.GridPlanner`).
+    planners, see :class:`~sb3_qmix.planners.grid.GridPlanner`). A planner that reads something
+    else overrides :meth:`_batch` too (:class:`~sb3_qmix.planners.random.RandomPlanner`: the mask alone).
 
     :param task: the task adapter, its registered name, or an environment to look it up
         from (see :func:`sb3_qmix.planners.get_task`)
     :param task_class: the adapter class the planner needs (``None``: any that fits :attr:`reads`)
     """
 
-    #: the entry of the observation Dict that :meth:`_plan` reads: ``"obs"`` or ``"state"``
+    #: the entry of the observation Dict that :meth:`_plan` reads: ``"obs"`` or ``"state"`` (another
+    #: entry needs its own :meth:`_batch`)
     reads: str = "obs"
     #: ``True``: an action the mask forbids is an error (these planners pick available actions by
     #: construction); ``False``: it is returned as planned, and

@@ -63,6 +63,33 @@ class RwareWorld:
         return int(self.pos[i, 1]) * self.n_cols + int(self.pos[i, 0])
 
 
+@dataclass(frozen=True)
+class _Scene:
+    """What :meth:`RwarePlanner.plan_env`'s steps share about one warehouse (flat cells ``y * n_cols + x``)."""
+
+    world: RwareWorld
+    n_agents: int
+    n_cells: int
+    flat: dict[str, np.ndarray]  # the world's shelf / requested / highway / goal maps, flattened
+    cells: list[int]  # each robot's cell
+    poses: list[int]  # each robot's pose, cell * 4 + heading
+    carried: np.ndarray  # (n_cells,) a robot carries a shelf there
+    blocked: np.ndarray  # (n_cells,) a standing shelf: loaded robots cannot enter
+    goal_cells: tuple[int, ...]
+    empty_slots: tuple[int, ...]  # shelf slots with no shelf, where a carried shelf can go back
+    to_goal: list[float]  # a loaded robot's steps from each pose to the nearest goal
+
+
+@dataclass
+class _Roles:
+    """Each robot's role in :meth:`RwarePlanner.plan_env`, filled in by its steps (lists indexed by robot)."""
+
+    roles: list[str]  # deliver, put_down, return, pick_up, fetch, idle
+    targets: list[tuple[int, ...]]  # cells where the role's path may end
+    dists: list[float]  # steps to the target (inf: none needed), for the planning order
+    heuristics: list[list[float] | None]  # exact steps to the target from every pose
+
+
 class RwareTask(GridTask):
     """RWARE's global state (see :func:`sb3_qmix.envs.grid_states.rware_state`) as a :class:`RwareWorld`."""
 
@@ -204,6 +231,19 @@ class RwarePlanner(GridPlanner):
         :return: actions ``(n_agents,)`` and ``{"roles", "targets", "paths"}`` per agent
         """
         n_agents = action_mask.shape[0]
+        scene = self._scene(state, n_agents)
+        # The steps of the class docstring: 1. roles, of the loaded robots and then of the free ones
+        roles = self._carrier_roles(scene)
+        self._assign_shelves(scene, roles)
+        n_failed, paths = self._plan_paths(scene, roles)  # 2. and 3. paths, tried again on a dead-lock
+        actions = np.array(  # 4. each robot's first step
+            [TOGGLE_LOAD if roles.roles[i] in ("pick_up", "put_down") else _first_action(paths[i]) for i in range(n_agents)],
+            dtype=np.int64,
+        )
+        return actions, {"roles": roles.roles, "targets": roles.targets, "paths": paths, "failed": n_failed}
+
+    def _scene(self, state: np.ndarray, n_agents: int) -> _Scene:
+        """:return: the warehouse of ``state`` with the flat maps the planning steps share"""
         w = self.task.parse_state(state, n_agents)
         n_cells = w.n_rows * w.n_cols
         flat = {name: getattr(w, name).reshape(-1) for name in ("shelf", "requested", "highway", "goal")}
@@ -215,51 +255,63 @@ class RwarePlanner(GridPlanner):
         goal_cells = tuple(int(c) for c in np.flatnonzero(flat["goal"]))
         empty_slots = tuple(int(c) for c in np.flatnonzero(~flat["highway"] & ~flat["shelf"]))
         to_goal = self.distances(w, goal_cells, blocked)
+        return _Scene(w, n_agents, n_cells, flat, cells, poses, carried, blocked, goal_cells, empty_slots, to_goal)
 
-        roles: list[str] = [""] * n_agents
-        targets: list[tuple[int, ...]] = [()] * n_agents
-        dists = [INF] * n_agents
-        heuristics: list[list[float] | None] = [None] * n_agents
+    def _carrier_roles(self, scene: _Scene) -> _Roles:
+        """:return: the roles of the robots carrying a shelf (deliver, put down, return); the others' are empty"""
+        w, flat, cells, n_agents = scene.world, scene.flat, scene.cells, scene.n_agents
+        roles = _Roles([""] * n_agents, [()] * n_agents, [INF] * n_agents, [None] * n_agents)
         for i in range(n_agents):
             if not w.carrying[i]:
                 continue
             if flat["requested"][cells[i]]:
-                roles[i], targets[i], heuristics[i] = "deliver", goal_cells, to_goal
+                roles.roles[i], roles.targets[i], roles.heuristics[i] = "deliver", scene.goal_cells, scene.to_goal
             elif not flat["highway"][cells[i]]:
-                roles[i], targets[i] = "put_down", (cells[i],)  # on an empty slot: put it down here
+                roles.roles[i], roles.targets[i] = "put_down", (cells[i],)  # on an empty slot: put it down here
             else:
-                roles[i], targets[i] = "return", empty_slots
-                heuristics[i] = self.distances(w, empty_slots, blocked)
-            if heuristics[i] is not None:
-                dists[i] = heuristics[i][poses[i]]
+                roles.roles[i], roles.targets[i] = "return", scene.empty_slots
+                roles.heuristics[i] = self.distances(w, scene.empty_slots, scene.blocked)
+            heuristic = roles.heuristics[i]
+            if heuristic is not None:
+                roles.dists[i] = heuristic[scene.poses[i]]
+        return roles
 
-        free = [i for i in range(n_agents) if not w.carrying[i]]
-        shelves = [int(c) for c in np.flatnonzero(flat["requested"] & flat["shelf"] & ~carried)]
+    def _assign_shelves(self, scene: _Scene, roles: _Roles) -> None:
+        """Match the free robots to the requested standing shelves (Hungarian method); the rest idle."""
+        w, cells, poses = scene.world, scene.cells, scene.poses
+        free = [i for i in range(scene.n_agents) if not w.carrying[i]]
+        shelves = [int(c) for c in np.flatnonzero(scene.flat["requested"] & scene.flat["shelf"] & ~scene.carried)]
         if free and shelves:
             cost = np.full((len(free), len(shelves)), 1e6)
             for s, cell in enumerate(shelves):
                 fetch = self.distances(w, (cell,), None)
-                carry = min(to_goal[cell * 4 + d] for d in range(4))
+                carry = min(scene.to_goal[cell * 4 + d] for d in range(4))
                 for r, i in enumerate(free):
                     cost[r, s] = min(fetch[poses[i]] + 1 + carry, 1e6)
             rows, cols = linear_sum_assignment(cost)
             for r, s in zip(rows, cols, strict=False):
                 i, cell = free[r], shelves[s]
                 if cells[i] == cell:
-                    roles[i], targets[i] = "pick_up", (cell,)
+                    roles.roles[i], roles.targets[i] = "pick_up", (cell,)
                 else:
-                    roles[i], targets[i] = "fetch", (cell,)
-                    heuristics[i] = self.distances(w, (cell,), None)
-                    dists[i] = heuristics[i][poses[i]]
+                    roles.roles[i], roles.targets[i] = "fetch", (cell,)
+                    heuristic = roles.heuristics[i] = self.distances(w, (cell,), None)
+                    roles.dists[i] = heuristic[poses[i]]
         for i in free:
-            if not roles[i]:
-                roles[i] = "idle"
+            if not roles.roles[i]:
+                roles.roles[i] = "idle"
 
+    def _plan_paths(self, scene: _Scene, roles: _Roles) -> tuple[int, list[list[int]]]:
+        """Prioritised space-time A* for every robot, tried again with a robot that found no path first.
+
+        :return: the number of robots without a path in the best try, and its paths (poses per tick)
+        """
+        w, cells, poses, n_agents, role = scene.world, scene.cells, scene.poses, scene.n_agents, roles.roles
         horizon = self.horizon or 2 * (w.n_rows + w.n_cols) + 16
-        in_place = [i for i in range(n_agents) if roles[i] in ("pick_up", "put_down")]
-        loaded = sorted((i for i in range(n_agents) if roles[i] in ("deliver", "return")), key=lambda i: (dists[i], i))
-        fetching = sorted((i for i in range(n_agents) if roles[i] == "fetch"), key=lambda i: (dists[i], i))
-        idle = [i for i in range(n_agents) if roles[i] == "idle"]
+        in_place = [i for i in range(n_agents) if role[i] in ("pick_up", "put_down")]
+        loaded = sorted((i for i in range(n_agents) if role[i] in ("deliver", "return")), key=lambda i: (roles.dists[i], i))
+        fetching = sorted((i for i in range(n_agents) if role[i] == "fetch"), key=lambda i: (roles.dists[i], i))
+        idle = [i for i in range(n_agents) if role[i] == "idle"]
         order = in_place + loaded + fetching + idle
         fwd = self.forward_cells(w.n_rows, w.n_cols)
         best: tuple[int, list[list[int]]] | None = None
@@ -269,17 +321,17 @@ class RwarePlanner(GridPlanner):
         # leaves them time to back away.
         for attempt in range(self.restarts + 1):
             stay = 1 if attempt == 0 else self.stay_ticks
-            res = Reservations(n_cells, horizon)
+            res = Reservations(scene.n_cells, horizon)
             paths: list[list[int]] = [[] for _ in range(n_agents)]
             failed = []
             for rank, i in enumerate(order):
                 waiting = {cells[j] for j in order[rank + 1 :]}
-                if roles[i] in ("pick_up", "put_down"):
+                if role[i] in ("pick_up", "put_down"):
                     paths[i], found = [poses[i], poses[i]], True
                 else:
                     paths[i], found = self._search(
-                        poses[i], roles[i], targets[i], heuristics[i], bool(w.carrying[i]), blocked, res, waiting,
-                        stay, fwd, goal_cells, horizon,
+                        poses[i], role[i], roles.targets[i], roles.heuristics[i], bool(w.carrying[i]), scene.blocked,
+                        res, waiting, stay, fwd, scene.goal_cells, horizon,
                     )  # fmt: skip
                 if not found:
                     failed.append(i)
@@ -290,12 +342,7 @@ class RwarePlanner(GridPlanner):
                 break
             order = [failed[0]] + [j for j in order if j != failed[0]]
         assert best is not None
-        paths = best[1]
-        actions = np.array(
-            [TOGGLE_LOAD if roles[i] in ("pick_up", "put_down") else _first_action(paths[i]) for i in range(n_agents)],
-            dtype=np.int64,
-        )
-        return actions, {"roles": roles, "targets": targets, "paths": paths, "failed": best[0]}
+        return best
 
     def _search(
         self,

@@ -274,52 +274,13 @@ def load_causal_lm(
     if device is None:
         device = "cuda" if torch.cuda.is_available() else "cpu"
     if model is None and adapter is not None:
-        recorded = read_planner_config(adapter).get("base_model")
-        if recorded is None:
-            adapter_cfg = Path(adapter) / "adapter_config.json"
-            recorded = json.loads(adapter_cfg.read_text()).get("base_model_name_or_path") if adapter_cfg.exists() else None
-        if recorded == "<object>":
-            raise ValueError(
-                f"The adapter in {adapter} was trained on a model passed as an object; pass that model "
-                "(and its tokenizer) as model= and tokenizer= to load it."
-            )
-        model = recorded or DEFAULT_MODEL
-    if model is None or model == DEFAULT_MODEL:
-        name, model = DEFAULT_MODEL, str(default_model_path(cache, progress=progress))
-        local_files_only = True
-    elif isinstance(model, (str, os.PathLike)):
-        name = str(model)
-        if local_files_only is None:
-            local_files_only = Path(model).expanduser().exists()
-    else:
-        name = getattr(getattr(model, "config", None), "name_or_path", "") or type(model).__name__
-        if tokenizer is None:
-            raise ValueError("A ready model needs its tokenizer: pass tokenizer= as well.")
-
+        model = _adapter_base_model(adapter)
+    name, model, local_files_only = _resolve_model(model, tokenizer, local_files_only, cache, progress)
     if isinstance(model, (str, os.PathLike)):
-        kwargs: dict[str, Any] = {"local_files_only": bool(local_files_only), "trust_remote_code": trust_remote_code}
-        if load_in_8bit:
-            if not str(device).startswith("cuda"):
-                raise ValueError("load_in_8bit needs a CUDA device (bitsandbytes); on CPU use dtype='bfloat16'.")
-            _require("bitsandbytes")
-            kwargs["quantization_config"] = transformers.BitsAndBytesConfig(load_in_8bit=True)
-            kwargs["device_map"] = {"": device}
-        else:
-            kwargs[_dtype_kwarg()] = resolve_dtype(dtype, device)
-        try:
-            loaded = transformers.AutoModelForCausalLM.from_pretrained(str(model), **kwargs)
-        except OSError as err:
-            if local_files_only:
-                raise OSError(
-                    f"Cannot load model {name!r} offline ({err}). Fix: pass an existing folder, or a hub id with "
-                    "local_files_only=False to let transformers download it."
-                ) from err
-            raise
+        path = str(model)
+        model = _from_pretrained(path, name, device, dtype, load_in_8bit, local_files_only, trust_remote_code)
         if tokenizer is None:
-            tokenizer = str(model)
-        model = loaded
-        if not load_in_8bit:
-            model = model.to(device)
+            tokenizer = path
     elif dtype not in (None, "auto"):
         model = model.to(device=device, dtype=resolve_dtype(dtype, device))
     else:
@@ -335,6 +296,84 @@ def load_causal_lm(
             model = model.merge_and_unload()  # inference only: fold LoRA into the weights, no per-layer overhead
     model.eval()
     return model, tokenizer, name
+
+
+def _adapter_base_model(adapter: str | os.PathLike) -> str:
+    """The base model an adapter was trained on, as its records name it.
+
+    :param adapter: the adapter folder
+    :return: the base model from :data:`PLANNER_CONFIG_FILE`, else PEFT's ``adapter_config.json``,
+        else :data:`DEFAULT_MODEL`
+    :raises ValueError: when the base model was passed as an object (nothing to load it from)
+    """
+    recorded = read_planner_config(adapter).get("base_model")
+    if recorded is None:
+        adapter_cfg = Path(adapter) / "adapter_config.json"
+        recorded = json.loads(adapter_cfg.read_text()).get("base_model_name_or_path") if adapter_cfg.exists() else None
+    if recorded == "<object>":
+        raise ValueError(
+            f"The adapter in {adapter} was trained on a model passed as an object; pass that model "
+            "(and its tokenizer) as model= and tokenizer= to load it."
+        )
+    return recorded or DEFAULT_MODEL
+
+
+def _resolve_model(
+    model: Any, tokenizer: Any, local_files_only: bool | None, cache: str | os.PathLike | None, progress: bool
+) -> tuple[str, Any, bool | None]:
+    """Name the model and find where it loads from (the arguments as :func:`load_causal_lm` takes them).
+
+    :return: ``(name, model, local_files_only)``: ``model`` is a path or hub id to load from, or
+        the ready model; the default model is converted first and always loads offline
+    :raises ValueError: for a ready model without its tokenizer
+    """
+    if model is None or model == DEFAULT_MODEL:
+        return DEFAULT_MODEL, str(default_model_path(cache, progress=progress)), True
+    if isinstance(model, (str, os.PathLike)):
+        if local_files_only is None:
+            local_files_only = Path(model).expanduser().exists()
+        return str(model), model, local_files_only
+    name = getattr(getattr(model, "config", None), "name_or_path", "") or type(model).__name__
+    if tokenizer is None:
+        raise ValueError("A ready model needs its tokenizer: pass tokenizer= as well.")
+    return name, model, local_files_only
+
+
+def _from_pretrained(
+    path: str,
+    name: str,
+    device: str,
+    dtype: Any,
+    load_in_8bit: bool,
+    local_files_only: bool | None,
+    trust_remote_code: bool,
+) -> Any:
+    """Load a model folder or hub id onto ``device`` (the arguments as :func:`load_causal_lm` takes them).
+
+    :return: the model, in 8 bit on ``device`` or in ``dtype`` moved there
+    :raises ValueError: for ``load_in_8bit`` off CUDA
+    :raises OSError: when it cannot be loaded offline, saying how to allow a download
+    """
+    transformers = _require("transformers")
+    kwargs: dict[str, Any] = {"local_files_only": bool(local_files_only), "trust_remote_code": trust_remote_code}
+    if load_in_8bit:
+        if not str(device).startswith("cuda"):
+            raise ValueError("load_in_8bit needs a CUDA device (bitsandbytes); on CPU use dtype='bfloat16'.")
+        _require("bitsandbytes")
+        kwargs["quantization_config"] = transformers.BitsAndBytesConfig(load_in_8bit=True)
+        kwargs["device_map"] = {"": device}
+    else:
+        kwargs[_dtype_kwarg()] = resolve_dtype(dtype, device)
+    try:
+        model = transformers.AutoModelForCausalLM.from_pretrained(path, **kwargs)
+    except OSError as err:
+        if local_files_only:
+            raise OSError(
+                f"Cannot load model {name!r} offline ({err}). Fix: pass an existing folder, or a hub id with "
+                "local_files_only=False to let transformers download it."
+            ) from err
+        raise
+    return model if load_in_8bit else model.to(device)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -189,49 +189,16 @@ class QMIX(OffPolicyAlgorithm):
         expert_margin: Any = UNSET,
         expert_margin_gap: Any = UNSET,
     ) -> None:
-        #: the env's name and keyword arguments when it was given by name (saved with the model, so that
-        #: ``sb3-qmix eval`` and ``QMIX.load(path, env=model.env_name)`` find it again); else ``None``
-        self.env_name: str | None = env if isinstance(env, str) else None
-        self.env_kwargs: dict[str, Any] | None = dict(env_kwargs or {}) if isinstance(env, str) else None
-        if isinstance(env, str):
-            env = env_from_name(env, n_envs, seed, env_kwargs, vectorized)
-        elif n_envs is not None or env_kwargs is not None or vectorized is not None:
-            raise ValueError(
-                "n_envs, env_kwargs and vectorized only apply when env is a name, got a built env "
-                f"({type(env).__name__}). Fix: drop them, or pass the env's name (e.g. 'simple_spread_v3')."
-            )
-        if max_grad_norm is not None and not max_grad_norm > 0:
-            raise ValueError(f"max_grad_norm must be > 0 or None (no clipping), got {max_grad_norm}.")
-        if mixer not in ("qmix", "vdn"):
-            raise ValueError(f"Unknown mixer {mixer!r}. Fix: use 'qmix' or 'vdn'.")
-        if isinstance(policy, str):
-            # Resolve the alias here: SB3 rejects the name "MlpPolicy" for Dict observations.
-            if policy not in self.policy_aliases:
-                raise ValueError(f"Unknown policy {policy!r}. Fix: use one of {sorted(self.policy_aliases)}.")
-            policy = self.policy_aliases[policy]  # type: ignore[assignment]
+        env = self._resolve_env(env, n_envs, seed, env_kwargs, vectorized)
+        self._check_update_options(max_grad_norm, mixer)
+        policy = self._policy_class(policy)
         super().__init__(
-            policy,
-            env,  # type: ignore[arg-type]
-            learning_rate,
-            buffer_size,
-            learning_starts,
-            batch_size,
-            tau,
-            gamma,
-            train_freq,
-            gradient_steps,
-            replay_buffer_class=EpisodeReplayBuffer,
-            replay_buffer_kwargs=dict(replay_buffer_kwargs or {}),
+            policy, env, learning_rate, buffer_size, learning_starts, batch_size, tau, gamma, train_freq,  # type: ignore[arg-type]
+            gradient_steps, replay_buffer_class=EpisodeReplayBuffer, replay_buffer_kwargs=dict(replay_buffer_kwargs or {}),
             policy_kwargs=dict(policy_kwargs or {}),  # copied: _setup_model adds entries
-            stats_window_size=stats_window_size,
-            tensorboard_log=tensorboard_log,
-            verbose=verbose,
-            device=device,
-            seed=seed,
-            sde_support=False,
-            support_multi_env=True,
-            supported_action_spaces=(spaces.MultiDiscrete,),
-        )
+            stats_window_size=stats_window_size, tensorboard_log=tensorboard_log, verbose=verbose, device=device, seed=seed,
+            sde_support=False, support_multi_env=True, supported_action_spaces=(spaces.MultiDiscrete,),
+        )  # fmt: skip
         self.exploration_initial_eps = exploration_initial_eps
         self.exploration_final_eps = exploration_final_eps
         self.exploration_fraction = exploration_fraction
@@ -240,6 +207,69 @@ class QMIX(OffPolicyAlgorithm):
         self.mixer_kind = mixer
         self.double_q = double_q
         self.normalize_reward = normalize_reward
+        self._set_learning_options(td_lambda, ensemble_size, ensemble_type, ensemble_kwargs)
+        # renamed() warns at its caller's caller: called here, the warning points at the user's line
+        self._set_margin_loss(
+            renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight"),
+            renamed(expert_margin_gap, "expert_margin_gap", margin, "margin"),
+        )
+        self._set_sequences(max_episode_length, sequence_length, burn_in)
+        self._init_run_state()
+        if _init_setup_model:
+            self._setup_model()
+
+    # -- the constructor's steps ---------------------------------------------------------
+
+    def _resolve_env(
+        self,
+        env: GymEnv | ParallelEnv | str,
+        n_envs: int | None,
+        seed: int | None,
+        env_kwargs: dict[str, Any] | None,
+        vectorized: bool | None,
+    ) -> GymEnv | ParallelEnv:
+        """Build the env from its name (with ``n_envs``, ``env_kwargs``, ``vectorized``) and remember the name.
+
+        :return: the env built from its name, or ``env`` as given
+        :raises ValueError: when those options come with a built env
+        """
+        #: the env's name and keyword arguments when it was given by name (saved with the model, so that
+        #: ``sb3-qmix eval`` and ``QMIX.load(path, env=model.env_name)`` find it again); else ``None``
+        self.env_name: str | None = env if isinstance(env, str) else None
+        self.env_kwargs: dict[str, Any] | None = dict(env_kwargs or {}) if isinstance(env, str) else None
+        if isinstance(env, str):
+            return env_from_name(env, n_envs, seed, env_kwargs, vectorized)
+        if n_envs is not None or env_kwargs is not None or vectorized is not None:
+            raise ValueError(
+                "n_envs, env_kwargs and vectorized only apply when env is a name, got a built env "
+                f"({type(env).__name__}). Fix: drop them, or pass the env's name (e.g. 'simple_spread_v3')."
+            )
+        return env
+
+    @staticmethod
+    def _check_update_options(max_grad_norm: float | None, mixer: str) -> None:
+        """:raises ValueError: for a ``max_grad_norm`` that is not > 0 or ``None``, or an unknown ``mixer``"""
+        if max_grad_norm is not None and not max_grad_norm > 0:
+            raise ValueError(f"max_grad_norm must be > 0 or None (no clipping), got {max_grad_norm}.")
+        if mixer not in ("qmix", "vdn"):
+            raise ValueError(f"Unknown mixer {mixer!r}. Fix: use 'qmix' or 'vdn'.")
+
+    def _policy_class(self, policy: str | type[QMIXPolicy]) -> type[QMIXPolicy]:
+        """:return: the policy class of an alias of :attr:`policy_aliases`, or ``policy`` as given
+
+        :raises ValueError: for an unknown alias
+        """
+        if isinstance(policy, str):
+            # Resolve the alias here: SB3 rejects the name "MlpPolicy" for Dict observations.
+            if policy not in self.policy_aliases:
+                raise ValueError(f"Unknown policy {policy!r}. Fix: use one of {sorted(self.policy_aliases)}.")
+            policy = self.policy_aliases[policy]  # type: ignore[assignment]
+        return policy  # type: ignore[return-value]
+
+    def _set_learning_options(
+        self, td_lambda: float, ensemble_size: int, ensemble_type: str, ensemble_kwargs: dict[str, Any] | None
+    ) -> None:
+        """Check and keep the TD(lambda) and ensemble options (see the class docstring)."""
         if not 0.0 <= td_lambda <= 1.0:
             raise ValueError(f"td_lambda must be in [0, 1], got {td_lambda}.")
         self.td_lambda = td_lambda
@@ -250,12 +280,25 @@ class QMIX(OffPolicyAlgorithm):
             raise ValueError(f"Unknown ensemble_type {ensemble_type!r}. Fix: use 'mixers' or 'heads'.")
         self.ensemble_type = ensemble_type
         self.ensemble_kwargs = dict(ensemble_kwargs or {})
-        margin_loss_weight = renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
-        margin = renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
+
+    def _set_margin_loss(self, margin_loss_weight: float, margin: float) -> None:
+        """Check and keep the weight and the margin of DQfD's large-margin loss."""
         if margin_loss_weight < 0 or margin < 0:
             raise ValueError(f"margin_loss_weight and margin must be >= 0, got {margin_loss_weight}, {margin}.")
         self.margin_loss_weight = margin_loss_weight
         self.margin = margin
+
+    def _set_sequences(self, max_episode_length: int | None, sequence_length: int | None, burn_in: int | None) -> None:
+        """Check and keep the episode, window and burn-in lengths (``None``: set from the env in ``_setup_model``)."""
+        self.max_episode_length = max_episode_length
+        for name, value, low in (("sequence_length", sequence_length, 1), ("burn_in", burn_in, 0)):
+            if value is not None and (int(value) != value or value < low):
+                raise ValueError(f"{name} must be an integer >= {low} or None, got {value}.")
+        self.sequence_length = sequence_length
+        self.burn_in = burn_in
+
+    def _init_run_state(self) -> None:
+        """Start what acting and learning fill in as they go (the ensemble is built by ``_setup_model``)."""
         self.ensemble: MixerEnsemble | HeadEnsemble | None = None
         # Called at every acting step while learning (see _sample_action); None: the agent acts alone.
         self.expert_hook: ExpertHook | None = None
@@ -263,18 +306,10 @@ class QMIX(OffPolicyAlgorithm):
         #: ``"action_gap"`` (``1 / gap`` of the learner's nearest tie; no ensemble needed)
         self.gate_signal = "ensemble_std"
         self.last_uncertainty: np.ndarray | None = None  # (n_envs,) ensemble std at the last acting step
-        self.max_episode_length = max_episode_length
-        for name, value, low in (("sequence_length", sequence_length, 1), ("burn_in", burn_in, 0)):
-            if value is not None and (int(value) != value or value < low):
-                raise ValueError(f"{name} must be an integer >= {low} or None, got {value}.")
-        self.sequence_length = sequence_length
-        self.burn_in = burn_in
-        self.exploration_rate = exploration_initial_eps
+        self.exploration_rate = self.exploration_initial_eps
         self._n_calls = 0
         self.agent_names: list[str] | None = None
         self._hidden: th.Tensor | None = None  # acting hidden state of recurrent agents, (n_envs, n_agents, H)
-        if _init_setup_model:
-            self._setup_model()
 
     @property
     def expert_margin(self) -> float:

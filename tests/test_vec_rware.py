@@ -412,7 +412,7 @@ def test_default_builder_picks_the_port_and_falls_back_with_a_notice() -> None:
     assert isinstance(make_ma_vec_env("rware:rware-tiny-2ag-v2", vectorized=False), DummyVecEnv)
     assert isinstance(make_ma_vec_env("simple_spread_v3"), DummyVecEnv)  # simple_spread's default is unchanged
     assert has_vectorized_port("rware:rware-tiny-2ag-v2") and has_vectorized_port("simple_spread_v3")
-    assert not has_vectorized_port("lbforaging:Foraging-8x8-2p-2f-coop-v3")
+    assert has_vectorized_port("lbforaging:Foraging-8x8-2p-2f-coop-v3")  # VecLbf (tests/test_vec_lbf.py)
     with pytest.warns(UserWarning, match="observation_type.*original rware env"):
         env = make_ma_vec_env("rware:rware-tiny-2ag-v2", env_kwargs=dict(observation_type=ObservationType.IMAGE))
     assert isinstance(env, DummyVecEnv)

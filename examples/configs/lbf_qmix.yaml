@@ -7,6 +7,9 @@ name: lbf_qmix
 description: plain QMIX (MlpPolicy, defaults, gamma 0.9) on LBF 8x8-2p-2f-coop
 env: lbforaging:Foraging-8x8-2p-2f-coop-v3
 env_kwargs: {}
+# One field, as in the documented results: the batched port VecLbf (the default for the name)
+# replays the original env's episodes at any n_envs, so n_envs: 1 keeps those runs as they were.
+n_envs: 1
 policy: MlpPolicy
 total_timesteps: 2_000_000
 seed: 0

@@ -16,6 +16,7 @@ from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.gymma import gymma_factory
 from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, resolve_mpe2_name
 from sb3_qmix.envs.suggest import unknown_env_name_message, unknown_gym_id_message
+from sb3_qmix.envs.vec_lbf import VecLbf, lbf_port_kwargs, lbf_port_problem
 from sb3_qmix.envs.vec_rware import VecRware, rware_port_kwargs, rware_port_problem
 from sb3_qmix.envs.vec_simple_spread import VecSimpleSpread
 
@@ -103,11 +104,29 @@ def make_parallel_env(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) ->
     return parallel
 
 
+def _grid_port(env: str, env_kwargs: dict[str, Any] | None) -> tuple[type[VecEnv], str, dict[str, Any], str | None] | None:
+    """The batched port of a gymma grid world, if ``env`` names one.
+
+    :param env: an env name.
+    :param env_kwargs: the user's keyword arguments.
+    :return: ``(port class, family, merged kwargs, why the port cannot build them or None)``, or
+        ``None`` when ``env`` is no registered rware ``Warehouse`` or lbforaging ``ForagingEnv`` id.
+    """
+    kwargs = rware_port_kwargs(env, env_kwargs)
+    if kwargs is not None:
+        return VecRware, "rware", kwargs, rware_port_problem(kwargs)
+    kwargs = lbf_port_kwargs(env, env_kwargs)
+    if kwargs is not None:
+        return VecLbf, "lbforaging", kwargs, lbf_port_problem(kwargs)
+    return None
+
+
 def has_vectorized_port(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) -> bool:
     """Whether :func:`make_ma_vec_env` can build ``env`` as a batched numpy port with these kwargs.
 
-    True for simple_spread with discrete actions (:class:`~sb3_qmix.envs.VecSimpleSpread`) and for
-    the RWARE variants :class:`~sb3_qmix.envs.VecRware` covers (see :func:`rware_port_problem`).
+    True for simple_spread with discrete actions (:class:`~sb3_qmix.envs.VecSimpleSpread`), for
+    the RWARE variants :class:`~sb3_qmix.envs.VecRware` covers (see :func:`rware_port_problem`)
+    and for the LBF variants :class:`~sb3_qmix.envs.VecLbf` covers (see :func:`lbf_port_problem`).
 
     :param env: an env name (anything else has no port).
     :param env_kwargs: the env's keyword arguments.
@@ -117,8 +136,8 @@ def has_vectorized_port(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) 
         return False
     if is_simple_spread(env):
         return not (env_kwargs or {}).get("continuous_actions", False)
-    kwargs = rware_port_kwargs(env, env_kwargs)
-    return kwargs is not None and rware_port_problem(kwargs) is None
+    port = _grid_port(env, env_kwargs)
+    return port is not None and port[3] is None
 
 
 def make_ma_vec_env(
@@ -135,7 +154,7 @@ def make_ma_vec_env(
     """Create a VecEnv of :class:`ParallelEnvAdapter`, modelled on SB3's ``make_vec_env``.
 
     Each slot is one whole multi-agent env wrapped in SB3's ``Monitor`` (team return and length).
-    Two envs also have a batched numpy port with the same spaces, observations, rewards and
+    Three envs also have a batched numpy port with the same spaces, observations, rewards and
     episode ends, stepped all at once (``VecMonitor`` keeps the team return and length):
 
     - RWARE (``"rware:rware-tiny-2ag-v2"`` and the other registered ``Warehouse`` ids):
@@ -144,6 +163,11 @@ def make_ma_vec_env(
       custom layout, rendering, ``gymnasium.make`` options such as ``max_episode_steps``) fall back
       to the original env with a warning; a ``vec_env_cls`` or ``vec_env_kwargs`` also selects the
       original.
+    - LBF (``"lbforaging:Foraging-8x8-2p-2f-coop-v3"`` and the other registered ``ForagingEnv``
+      ids with vector observations): :class:`~sb3_qmix.envs.VecLbf`, **used by default** (it
+      replays lbforaging step by step, seeds included). Grid observations, rendering and
+      non-square fields fall back to the original env with a warning; ``vec_env_cls`` or
+      ``vec_env_kwargs`` select the original too.
     - simple_spread: :class:`~sb3_qmix.envs.VecSimpleSpread`, only with ``vectorized=True``. The
       default stays the PettingZoo env, which evaluations use as the reference.
 
@@ -158,33 +182,34 @@ def make_ma_vec_env(
     :param monitor_dir: where ``Monitor`` writes its CSV files (``None``: not written).
     :param vec_env_kwargs: keyword arguments for the VecEnv class.
     :param vectorized: ``True`` for the batched port (an error where there is none), ``False`` for
-        one original env per slot, ``None`` (default) for the port of RWARE and the original otherwise.
+        one original env per slot, ``None`` (default) for the ports of RWARE and LBF and the original otherwise.
     :return: the VecEnv.
     """
     if n_envs < 1:
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
-    rware_kwargs = rware_port_kwargs(env, env_kwargs) if isinstance(env, str) and vectorized is not False else None
-    if rware_kwargs is not None:
-        problem = rware_port_problem(rware_kwargs)
+    port = _grid_port(env, env_kwargs) if isinstance(env, str) and vectorized is not False else None
+    if port is not None:
+        port_cls, family, port_kwargs, problem = port
         if problem is None and (vec_env_cls is not None or vec_env_kwargs):
-            problem = "VecRware is its own VecEnv (vec_env_cls and vec_env_kwargs do not apply)"
+            problem = f"{port_cls.__name__} is its own VecEnv (vec_env_cls and vec_env_kwargs do not apply)"
         if problem is None:
-            vec: VecEnv = VecRware(
+            vec: VecEnv = port_cls(
                 n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, gym_id=env.rpartition(":")[2],
-                **rware_kwargs,
+                **port_kwargs,
             )  # fmt: skip
             return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
         if vectorized:
             raise ValueError(
-                f"vectorized=True, but VecRware cannot build {env!r} with these arguments: {problem}. "
-                "Fix: pass vectorized=False (or leave it unset) to step the original rware env."
+                f"vectorized=True, but {port_cls.__name__} cannot build {env!r} with these arguments: {problem}. "
+                f"Fix: pass vectorized=False (or leave it unset) to step the original {family} env."
             )
-        warnings.warn(f"{env}: {problem}, so the original rware env is used (vectorized=False).", stacklevel=2)
+        warnings.warn(f"{env}: {problem}, so the original {family} env is used (vectorized=False).", stacklevel=2)
     elif vectorized:
         if not is_simple_spread(env):
             raise ValueError(
                 f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))} and the "
-                f"registered rware ids ('rware:rware-tiny-2ag-v2', ...), got {env!r}. "
+                f"registered rware and lbforaging ids ('rware:rware-tiny-2ag-v2', "
+                f"'lbforaging:Foraging-8x8-2p-2f-coop-v3', ...), got {env!r}. "
                 "Fix: drop vectorized=True to step the env itself."
             )
         kwargs = dict(env_kwargs or {})
@@ -230,8 +255,9 @@ def env_from_name(
     :param n_envs: envs stepped together (``None``: 8 for a batched port, else 1).
     :param seed: seed of the first env.
     :param env_kwargs: keyword arguments of the env.
-    :param vectorized: use the batched numpy port, :class:`~sb3_qmix.envs.VecSimpleSpread` or
-        :class:`~sb3_qmix.envs.VecRware` (``None``: wherever one covers the env and its kwargs).
+    :param vectorized: use the batched numpy port, :class:`~sb3_qmix.envs.VecSimpleSpread`,
+        :class:`~sb3_qmix.envs.VecRware` or :class:`~sb3_qmix.envs.VecLbf` (``None``: wherever one
+        covers the env and its kwargs).
     :return: the VecEnv.
     """
     if vectorized is None and has_vectorized_port(name, env_kwargs):  # ports are checked step by step

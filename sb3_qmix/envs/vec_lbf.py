@@ -242,6 +242,7 @@ class VecLbf(VecEnv):
     :param seed: seed of field 0 (field ``i`` gets ``seed + i``); ``None`` for random seeds.
     :param gym_id: the registered id, kept in ``metadata["gym_id"]``.
     :param disable_env_checker: accepted and unused (a ``gymnasium.make`` option).
+    :param kwargs: anything else is refused with the reason (lbforaging has no such argument).
     :raises ValueError: for a variant the port does not cover (use ``vectorized=False``).
     """
 
@@ -270,6 +271,7 @@ class VecLbf(VecEnv):
         seed: int | None = None,
         gym_id: str | None = None,
         disable_env_checker: bool | None = None,
+        **kwargs: Any,
     ) -> None:
         if not _is_int(n_envs) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
@@ -286,6 +288,7 @@ class VecLbf(VecEnv):
             max_num_food=max_num_food, sight=sight, max_episode_steps=max_episode_steps, force_coop=force_coop,
             normalize_reward=normalize_reward, grid_observation=grid_observation,
             observe_agent_levels=observe_agent_levels, penalty=penalty, render_mode=render_mode, time_limit=time_limit,
+            **kwargs,
         )  # fmt: skip
         problem = lbf_port_problem(given)
         if problem is not None:

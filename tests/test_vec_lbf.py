@@ -379,7 +379,7 @@ def test_default_builder_picks_the_port_and_falls_back_with_a_notice() -> None:
     assert has_vectorized_port(LBF) and has_vectorized_port(LBF, dict(max_episode_steps=30, sight=2))
     # (grid_observation=True falls back too, but lbforaging 2.0 cannot build it under gymnasium 1.x: Box shape error)
     with pytest.warns(UserWarning, match="render_mode.*original lbforaging env"), warnings.catch_warnings():
-        warnings.filterwarnings("ignore", "The environment is being initialised with render_mode")  # gymnasium's
+        warnings.filterwarnings("ignore", ".*not in the possible render_modes")  # gymnasium's
         env = make_ma_vec_env(LBF, env_kwargs=dict(render_mode="rgb_array"))
     assert isinstance(env, DummyVecEnv)
     with warnings.catch_warnings():

@@ -435,3 +435,18 @@ def test_vec_env_api_state_access_and_bad_input() -> None:
         port.set_state(0, row=[6, 7], col=[6, 7], field=f)
     with pytest.raises(ValueError, match="Unknown state keys"):
         port.set_state(0, position=[0, 0])
+
+
+@pytest.mark.parametrize("gym_id", ["Foraging-8x8-2p-2f-coop-v3", "Foraging-6x6-5p-3f-v3"])
+def test_full_sight_shortcut_equals_the_windowed_observation(gym_id: str) -> None:
+    fast = VecLbf(n_envs=8, seed=1, **lbf_port_kwargs(gym_id, dict(observe_agent_levels=gym_id.startswith("Foraging-8"))))
+    assert fast._full_sight
+    slow = VecLbf(n_envs=8, seed=1, **lbf_port_kwargs(gym_id, dict(observe_agent_levels=gym_id.startswith("Foraging-8"))))
+    slow._full_sight = False  # the general path, which the -2s ids take
+    obs, s_obs = fast.reset(), slow.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(80):
+        for key in obs:
+            np.testing.assert_array_equal(s_obs[key], obs[key], err_msg=key)
+        actions = rng.integers(0, 6, (8, fast.n_agents))
+        obs, s_obs = fast.step(actions)[0], slow.step(actions)[0]

@@ -302,6 +302,7 @@ class VecLbf(VecEnv):
         self.n_actions = _N_ACTIONS
         self.field_size = (R, C)
         self.sight = int(sight)
+        self._full_sight = self.sight >= max(R, C) - 1  # (the registered ids without -2s)
         self.max_episode_steps = int(max_episode_steps)
         self.time_limit = int(time_limit) if time_limit is not None else None
         # what the adapter reads: the shortest declared limit
@@ -447,6 +448,13 @@ class VecLbf(VecEnv):
         state[:, :LBF_HEADER] = self._state_head
         state[:, LBF_HEADER : LBF_HEADER + 3 * F] = _compact(foods, alive, self._pad3).reshape(E, 3 * F)
         state[:, LBF_HEADER + 3 * F :] = players.reshape(E, 3 * n)
+        obs = np.empty((E, n, self.obs_dim), dtype=np.float32)
+        mask = np.ones((E, n, _N_ACTIONS), dtype=np.int8)
+        width = self._per_player
+        if self._full_sight:  # every window is the whole field: absolute cells, everything seen
+            obs[:, :, : 3 * F] = state[:, None, LBF_HEADER : LBF_HEADER + 3 * F]
+            obs[:, :, 3 * F :] = players[:, self._view_order, :width].reshape(E, n, width * n)
+            return {"obs": obs, "state": state, "action_mask": mask}
 
         # Each player's window: rows [top, bottom), cols [left, right), clipped to the field.
         top, left = np.maximum(row - s, 0), np.maximum(col - s, 0)  # (E, n)
@@ -463,16 +471,14 @@ class VecLbf(VecEnv):
         order = self._view_order
         pr, pc = row[:, order] - top[..., None], col[:, order] - left[..., None]  # (E, n, n)
         seen = (pr >= 0) & (pr <= 2 * s) & (pc >= 0) & (pc <= 2 * s)
-        width = self._per_player
         player_view = np.empty((E, n, n, width), dtype=np.int64)
         player_view[..., 0], player_view[..., 1] = pr, pc
         if width == 3:
             player_view[..., 2] = level[:, order]
         player_view = _compact(player_view, seen, self._pad3[:width])
-        obs = np.empty((E, n, self.obs_dim), dtype=np.float32)
         obs[:, :, : 3 * F] = food_view.reshape(E, n, 3 * F)
         obs[:, :, 3 * F :] = player_view.reshape(E, n, width * n)
-        return {"obs": obs, "state": state, "action_mask": np.ones((E, n, _N_ACTIONS), dtype=np.int8)}
+        return {"obs": obs, "state": state, "action_mask": mask}
 
     def _simulate(self, actions: np.ndarray) -> np.ndarray:
         """One ``ForagingEnv.step`` in every field.

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 
+import torch
+
 from sb3_qmix import QMIX, ExpertExplorationCallback, make_ma_vec_env
 from sb3_qmix.planners import LbfPlanner, RwarePlanner
 
@@ -34,11 +36,14 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rware-steps", type=int, default=500, help="RWARE episode length (its max_steps)")
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    # One thread: for these small nets torch's default (a thread per core) only adds contention; on
+    # 2 cores one thread is 3-9x faster (`python benchmarks/threads.py` times both settings on yours).
+    torch.set_num_threads(1)
 
     rware = make_ma_vec_env("rware:rware-tiny-2ag-v2", seed=args.seed, env_kwargs=dict(max_steps=args.rware_steps))
     lbf = make_ma_vec_env("lbforaging:Foraging-8x8-2p-2f-coop-v3", seed=args.seed)
     for name, env in (("rware", rware), ("lbf", lbf)):
-        space = env.observation_space  # RWARE's is the batched port VecRware, LBF's a DummyVecEnv of adapters
+        space = env.observation_space  # both are batched ports here, VecRware and VecLbf
         print(f"{name}: obs {space['obs'].shape}, state {space['state'].shape}, "
               f"{env.get_attr('n_actions')[0]} actions, episode limit {env.get_attr('max_episode_length')[0]}")  # fmt: skip
 

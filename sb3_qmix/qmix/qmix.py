@@ -124,7 +124,8 @@ class QMIX(OffPolicyAlgorithm):
     :param env_kwargs: keyword arguments for the env when ``env`` is a name (an error otherwise).
     :param vectorized: when ``env`` is a name, use its batched numpy port (default wherever one covers
         the env: :class:`~sb3_qmix.envs.VecSimpleSpread` for ``"simple_spread_v3"`` / ``"simple_spread_v4"``,
-        :class:`~sb3_qmix.envs.VecRware` for ``"rware:..."`` ids; the same dynamics as the originals,
+        :class:`~sb3_qmix.envs.VecRware` for ``"rware:..."`` ids, :class:`~sb3_qmix.envs.VecLbf` for
+        ``"lbforaging:..."`` ids; the same dynamics as the originals,
         checked step by step, with all envs stepped as one numpy batch).
     :param replay_buffer_kwargs: extra keyword arguments for the replay buffer.
     :param stats_window_size: episodes averaged in ``rollout/ep_rew_mean``.

@@ -247,11 +247,11 @@ def rgb_rendering():
     assert isinstance(frame, np.ndarray) and frame.ndim == 3 and frame.std() > 0
 
 
-def _tiny_model(tmp_path_factory, key: str, env_kwargs: dict) -> str:
+def _tiny_model(tmp_path_factory, key: str, env_kwargs: dict, n_envs: int | None = None) -> str:
     """A QMIX with a 2-mixer ensemble (a non-zero uncertainty) after 200 steps, saved in a folder of its own."""
     path = tmp_path_factory.mktemp("model") / "model.zip"
     model = QMIX("MlpPolicy", key, env_kwargs=env_kwargs, learning_starts=100, buffer_size=2000, ensemble_size=2,
-                 policy_kwargs=dict(hidden_dim=8), seed=0)  # fmt: skip
+                 policy_kwargs=dict(hidden_dim=8), seed=0, n_envs=n_envs)  # fmt: skip
     model.learn(200)
     model.save(path)
     return str(path)
@@ -259,7 +259,8 @@ def _tiny_model(tmp_path_factory, key: str, env_kwargs: dict) -> str:
 
 @pytest.fixture(scope="module")
 def lbf_model(tmp_path_factory):
-    return _tiny_model(tmp_path_factory, LBF, {})
+    # One field, the setting the eval test's threshold was tuned on (VecLbf replays the original's episodes).
+    return _tiny_model(tmp_path_factory, LBF, {}, n_envs=1)
 
 
 @pytest.fixture(scope="module")

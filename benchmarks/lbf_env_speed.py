@@ -117,11 +117,12 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(1)
 
     print(f"CPU: {cpu_info()}")
-    print(f"torch.backends.cpu.get_cpu_capability(): {torch.backends.cpu.get_cpu_capability()}, threads {torch.get_num_threads()}")
+    capability = torch.backends.cpu.get_cpu_capability()
+    print(f"torch.backends.cpu.get_cpu_capability(): {capability}, threads {torch.get_num_threads()}")
     print(f"load average before: {load_average()}")
     print(f"python {platform.python_version()}, numpy {np.__version__}")
-    header = f"{'env':<16} {'n_envs':>6} {'implementation':<16} {'steps/s (wall)':>15} {'steps/CPU s':>12} {'port / original (CPU)':>22}"
-    print(header)
+    print(f"{'env':<16} {'n_envs':>6} {'implementation':<16} {'steps/s (wall)':>15} {'steps/CPU s':>12}", end="")
+    print(f" {'port / original (CPU)':>22}")
     for label in ENVS:
         for n_envs in args.n_envs:
             o_wall, o_cpu = bench(label, n_envs, False, args.seconds, args.seed)

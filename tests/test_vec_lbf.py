@@ -1,4 +1,4 @@
-"""VecLbf against lbforaging 2.0 itself: step by step (random and expert actions), copied states, edge cases, spawns, refusals."""
+"""VecLbf against lbforaging 2.0: step by step (random and expert actions), copied states, edge cases, spawns, refusals."""
 
 from __future__ import annotations
 
@@ -31,13 +31,20 @@ def _situations(env: Any, actions: np.ndarray) -> Counter:
     """What happens in one lbforaging step, read from lbforaging's own objects (independent of the port)."""
     out: Counter = Counter()
     starts = [p.position for p in env.players]
-    valid = [int(a) if any(v.value == int(a) for v in env._valid_actions[p]) else 0 for p, a in zip(env.players, actions, strict=True)]
+    valid = [
+        int(a) if any(v.value == int(a) for v in env._valid_actions[p]) else 0
+        for p, a in zip(env.players, actions, strict=True)
+    ]
     out["invalid"] += sum(int(a) != v for a, v in zip(actions, valid, strict=True))
     targets = [(r + _STEP[a][0], c + _STEP[a][1]) for (r, c), a in zip(starts, valid, strict=True)]
     counts = Counter(targets)
     out["contested"] += sum(1 for t, k in counts.items() if k > 1 and t not in starts)
-    out["into_staying"] += sum(1 for i, t in enumerate(targets) if t != starts[i] and t in starts and targets[starts.index(t)] == t)
-    out["swap"] += sum(1 for i, t in enumerate(targets) if t != starts[i] and t in starts and targets[starts.index(t)] == starts[i])
+    out["into_staying"] += sum(
+        1 for i, t in enumerate(targets) if t != starts[i] and t in starts and targets[starts.index(t)] == t
+    )
+    out["swap"] += sum(
+        1 for i, t in enumerate(targets) if t != starts[i] and t in starts and targets[starts.index(t)] == starts[i]
+    )
     ends = [t if counts[t] == 1 else s for s, t in zip(starts, targets, strict=True)]
     out["shared_cell"] += len(ends) - len(set(ends))
     loaders = [i for i, a in enumerate(valid) if a == 5]
@@ -194,7 +201,9 @@ def test_copied_reset_states_step_like_lbforaging(gym_id: str) -> None:
     assert seen["finished"] > 0 and seen["load_ok"] > 0, seen
 
 
-def _set_both(raw: Any, port: VecLbf, players: list[tuple[int, int, int]], food: dict[tuple[int, int], int], steps: int = 0) -> None:
+def _set_both(
+    raw: Any, port: VecLbf, players: list[tuple[int, int, int]], food: dict[tuple[int, int], int], steps: int = 0
+) -> None:
     """Players ``(row, col, level)`` and food ``{(row, col): level}`` in lbforaging's env and field 0 of the port."""
     field = np.zeros(raw.field.shape, dtype=np.int32)
     for (r, c), level in food.items():
@@ -208,11 +217,11 @@ def _set_both(raw: Any, port: VecLbf, players: list[tuple[int, int, int]], food:
     _copy_reset_state(raw, port, 0)
 
 
-N, S, W, E, L, O = 1, 2, 3, 4, 5, 0  # NORTH, SOUTH, WEST, EAST, LOAD, NONE
+N, S, W, E, L, Z = 1, 2, 3, 4, 5, 0  # NORTH, SOUTH, WEST, EAST, LOAD, NONE (zero)
 # Hand-built situations on 8x8 fields: players (row, col, level), food, actions, (rewarded players or None).
 SCENARIOS: dict[str, tuple[list, dict, list[int]]] = {
     "contested_cell": ([(3, 3, 1), (3, 5, 1)], {(6, 6): 1}, [E, W]),
-    "into_a_staying_player": ([(3, 3, 1), (3, 4, 1)], {(6, 6): 1}, [E, O]),
+    "into_a_staying_player": ([(3, 3, 1), (3, 4, 1)], {(6, 6): 1}, [E, Z]),
     "into_a_loading_player": ([(5, 5, 1), (5, 6, 1)], {(6, 6): 3}, [E, L]),
     "swap": ([(3, 3, 1), (3, 4, 1)], {(6, 6): 1}, [E, W]),
     "chain_into_a_failed_move": ([(3, 2, 1), (3, 3, 1), (3, 5, 1)], {(6, 6): 1}, [E, E, W]),  # ends in a shared cell
@@ -220,10 +229,10 @@ SCENARIOS: dict[str, tuple[list, dict, list[int]]] = {
     "into_the_border": ([(0, 0, 1), (7, 7, 1)], {(4, 4): 1}, [N, S]),
     "into_food": ([(4, 3, 1), (3, 4, 1)], {(4, 4): 1}, [E, S]),
     "load_without_food": ([(1, 1, 1), (6, 6, 1)], {(4, 4): 1}, [L, L]),
-    "load_alone_enough": ([(4, 3, 2), (6, 6, 1)], {(4, 4): 2}, [L, O]),
-    "load_alone_too_weak": ([(4, 3, 1), (6, 6, 1)], {(4, 4): 2}, [L, O]),
+    "load_alone_enough": ([(4, 3, 2), (6, 6, 1)], {(4, 4): 2}, [L, Z]),
+    "load_alone_too_weak": ([(4, 3, 1), (6, 6, 1)], {(4, 4): 2}, [L, Z]),
     "load_together": ([(4, 3, 1), (4, 5, 2)], {(4, 4): 3}, [L, L]),
-    "adjacent_but_not_loading": ([(4, 3, 1), (4, 5, 2)], {(4, 4): 3}, [L, O]),
+    "adjacent_but_not_loading": ([(4, 3, 1), (4, 5, 2)], {(4, 4): 3}, [L, Z]),
     "two_groups_two_foods": ([(2, 1, 1), (2, 3, 1), (5, 4, 2), (5, 6, 1)], {(2, 2): 2, (5, 5): 3}, [L, L, L, L]),
     "food_next_to_the_top_row": ([(0, 3, 1), (1, 2, 1)], {(1, 3): 2}, [L, L]),  # loaders north and west of it
     "shared_cell_loaders": ([(4, 3, 1), (4, 3, 1)], {(4, 4): 2}, [L, L]),
@@ -423,7 +432,11 @@ def test_vec_env_api_state_access_and_bad_input() -> None:
     np.testing.assert_array_equal(obs["obs"], port._observe()["obs"][2])
     assert port.get_state(2)["food_spawned"] == state["food_spawned"]
     field = np.zeros((8, 8), dtype=np.int64)
-    for bad_food, match in [({(0, 3): 1}, "row 0"), ({(3, 3): 1, (4, 4): 1}, "within 2 steps"), ({(3, 3): 1, (3, 5): 1}, "within 2 steps")]:
+    for bad_food, match in [
+        ({(0, 3): 1}, "row 0"),
+        ({(3, 3): 1, (4, 4): 1}, "within 2 steps"),
+        ({(3, 3): 1, (3, 5): 1}, "within 2 steps"),
+    ]:
         f = field.copy()
         for cell, level in bad_food.items():
             f[cell] = level

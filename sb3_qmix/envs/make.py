@@ -104,7 +104,9 @@ def make_parallel_env(env: EnvSpec, env_kwargs: dict[str, Any] | None = None) ->
     return parallel
 
 
-def _grid_port(env: str, env_kwargs: dict[str, Any] | None) -> tuple[type[VecEnv], str, dict[str, Any], str | None] | None:
+def _grid_port(
+    env: str, env_kwargs: dict[str, Any] | None
+) -> tuple[type[VecRware] | type[VecLbf], str, dict[str, Any], str | None] | None:
     """The batched port of a gymma grid world, if ``env`` names one.
 
     :param env: an env name.

@@ -102,7 +102,10 @@ def lbf_port_problem(kwargs: Mapping[str, Any]) -> str | None:
     except (TypeError, ValueError):
         return f"field_size={kw['field_size']!r} must be (rows, cols)"
     if rows != cols:
-        return f"field_size={kw['field_size']!r}: non-square fields are not covered (lbforaging's observation bounds swap rows and columns)"
+        return (
+            f"field_size={kw['field_size']!r}: non-square fields are not covered "
+            "(lbforaging's observation bounds swap rows and columns)"
+        )
     if rows < 3:
         return f"field_size={kw['field_size']!r}: lbforaging spawns food inside the border, which needs at least 3 rows"
     lo, why = _levels(kw["min_player_level"], n, "min_player_level")
@@ -313,9 +316,10 @@ class VecLbf(VecEnv):
         self.penalty = float(penalty)
         self.reward_aggregation = reward_aggregation
         self.possible_agents = [f"agent_{i}" for i in range(n)]
-        self._min_player_level = _levels(min_player_level, n, "")[0]
-        self._max_player_level = _levels(max_player_level, n, "")[0]
-        self._min_food_level = _levels(min_food_level, F, "")[0]
+        settings = ((min_player_level, n), (max_player_level, n), (min_food_level, F))
+        lo, hi, food_lo = (_levels(value, count, "")[0] for value, count in settings)
+        assert lo is not None and hi is not None and food_lo is not None  # (checked by lbf_port_problem)
+        self._min_player_level, self._max_player_level, self._min_food_level = lo, hi, food_lo
         self._max_food_level = _levels(max_food_level, F, "", none_ok=True)[0]
 
         self._per_player = 3 if self.observe_agent_levels else 2
@@ -330,7 +334,8 @@ class VecLbf(VecEnv):
         )
         self.render_mode = None
         super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n))
-        self.metadata = {**self.metadata, "render_fps": 5, "name": "lbforaging", "gym_id": gym_id}
+        metadata: dict[str, Any] = {**self.metadata, "render_fps": 5, "name": "lbforaging", "gym_id": gym_id}
+        self.metadata = metadata
         self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
 
         E = self.num_envs
@@ -363,7 +368,7 @@ class VecLbf(VecEnv):
         return (row + 1) * self._Cp + col + 1
 
     def _reset_worlds(self, env_indices: Sequence[int] | np.ndarray) -> None:
-        """New episodes in some fields, drawing as ``ForagingEnv.reset`` does (positions forgotten first, as the gymma wrapper does).
+        """New episodes in some fields, drawing as ``ForagingEnv.reset`` does after the gymma wrapper cleared the positions.
 
         :param env_indices: fields to reset.
         """
@@ -401,12 +406,15 @@ class VecLbf(VecEnv):
             while len(foods) < F and attempts < _SPAWN_ATTEMPTS:
                 attempts += 1
                 row, col = int(rng.integers(1, R - 1)), int(rng.integers(1, C - 1))
-                if any(
-                    (abs(fr - row) <= 1 and abs(fc - col) <= 1)  # neighborhood(row, col): the 3x3 block
-                    or (fc == col and abs(fr - row) <= 2)  # neighborhood(..., distance=2, ignore_diag=True)
-                    or (fr == row and abs(fc - col) <= 2)
-                    for fr, fc, _ in foods
-                ) or (row, col) in taken:
+                if (
+                    any(
+                        (abs(fr - row) <= 1 and abs(fc - col) <= 1)  # neighborhood(row, col): the 3x3 block
+                        or (fc == col and abs(fr - row) <= 2)  # neighborhood(..., distance=2, ignore_diag=True)
+                        or (fr == row and abs(fc - col) <= 2)
+                        for fr, fc, _ in foods
+                    )
+                    or (row, col) in taken
+                ):
                     continue
                 k = len(foods)
                 level = int(low[k]) if low[k] == top[k] else int(rng.integers(low[k], top[k] + 1))

@@ -463,3 +463,34 @@ def test_full_sight_shortcut_equals_the_windowed_observation(gym_id: str) -> Non
             np.testing.assert_array_equal(s_obs[key], obs[key], err_msg=key)
         actions = rng.integers(0, 6, (8, fast.n_agents))
         obs, s_obs = fast.step(actions)[0], slow.step(actions)[0]
+
+
+def _returns(gym_id: str, vectorized: bool, policy: str, episodes: int, seed: int, **kwargs: Any) -> np.ndarray:
+    env = make_ma_vec_env(f"lbforaging:{gym_id}", episodes, seed, kwargs or None, vectorized=vectorized)
+    obs, rng, planner = env.reset(), np.random.default_rng(seed), LbfPlanner()
+    totals, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
+    while not done.all():
+        n_agents = env.action_space.shape[0]
+        actions = planner.predict(obs)[0] if policy == "expert" else rng.integers(0, 6, (episodes, n_agents))
+        obs, rewards, dones, _ = env.step(actions)
+        totals += np.where(done, 0.0, rewards)
+        done |= dones
+    return totals
+
+
+@pytest.mark.slow  # about 10 s in all: 100-episode samples of both envs on different seeds
+@pytest.mark.parametrize(
+    ("gym_id", "policy", "kwargs"),
+    [
+        ("Foraging-8x8-2p-2f-v3", "random", {}),
+        ("Foraging-8x8-3p-2f-v3", "expert", {}),
+        ("Foraging-15x15-4p-4f-v3", "random", dict(max_num_food=5)),
+    ],
+)
+def test_returns_on_other_seeds_agree_within_their_confidence_intervals(gym_id: str, policy: str, kwargs: dict) -> None:
+    ref = _returns(gym_id, False, policy, 100, 0, **kwargs)
+    port = _returns(gym_id, True, policy, 100, 50_000, **kwargs)
+    diff = abs(ref.mean() - port.mean())
+    se = np.sqrt(ref.var(ddof=1) / ref.size + port.var(ddof=1) / port.size)
+    assert diff <= 3 * se + 1e-9, (ref.mean(), port.mean(), se)
+    assert ref.mean() > 0  # a sample with something to compare

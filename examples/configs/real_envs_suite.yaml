@@ -22,15 +22,11 @@ experiments:
   - name: rware4_control_random
     config: rware_control_random.yaml
     overrides: {env: "rware:rware-tiny-4ag-v2"}
-  # RWARE tiny 2ag, issue 19's second round: with an expert, the warm-up and the gated steps
-  # explore, so epsilon decays over the first 100k steps (not 250k), and the learning rate decays
-  # linearly to a tenth, for a steadier final greedy policy. The control takes the same settings.
+  # RWARE tiny 2ag, issue 19's second round, measured worse: epsilon over the first 100k steps (not
+  # 250k) and the learning rate decaying linearly to a tenth gave 11.8 and 9.5 on seeds 0 and 1,
+  # against 16.1 and 12.0 at the defaults (docs/results.md, "RWARE learned").
   - name: rware_qmix_expert_v2
     config: rware_qmix_expert.yaml
-    overrides:
-      algorithm: {exploration_fraction: 0.1, learning_rate: {start: 1.0e-3, end: 1.0e-4}}
-  - name: rware_control_random_v2
-    config: rware_control_random.yaml
     overrides:
       algorithm: {exploration_fraction: 0.1, learning_rate: {start: 1.0e-3, end: 1.0e-4}}
   # The same recipe with recurrent agents (GRU, EPyMARL's agent for RWARE): a greedy MLP agent that

@@ -46,7 +46,8 @@ class BatchedVecEnv(VecEnv):
     - :meth:`_observe`: the observation batch of the current state;
     - ``step_wait``: step every world with :meth:`_pending_actions`, set each info's
       ``"TimeLimit.truncated"``, and start new episodes in the finished worlds with :meth:`_auto_reset`;
-    - optionally the texts of its errors: :attr:`actions_fix`, :attr:`render_fix`, :attr:`agents_name`.
+    - optionally the texts of its errors: :attr:`actions_fix`, :attr:`render_fix`, :attr:`agents_name`,
+      :attr:`worlds_name`.
 
     :param n_envs: number of worlds.
     :param observation_space: the space of one world's observation.
@@ -65,6 +66,8 @@ class BatchedVecEnv(VecEnv):
     render_fix: str = "build the original env to look at episodes."
     #: what the errors about the actions' shape call the number of agents
     agents_name: str = "n_agents"
+    #: what the error of :meth:`set_attr` calls the worlds
+    worlds_name: str = "worlds"
 
     def __init__(
         self, n_envs: int, observation_space: spaces.Space, action_space: spaces.Space, seed: int | None = None
@@ -213,7 +216,8 @@ class BatchedVecEnv(VecEnv):
         """
         if sorted(self._get_indices(indices)) != list(range(self.num_envs)):
             raise ValueError(
-                f"{type(self).__name__} worlds share their attributes, so set_attr cannot change a subset of them. "
+                f"{type(self).__name__} {self.worlds_name} share their attributes, "
+                "so set_attr cannot change a subset of them. "
                 "Fix: call set_attr with indices=None."
             )
         setattr(self, attr_name, value)

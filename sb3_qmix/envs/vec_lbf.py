@@ -23,14 +23,10 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
-from gymnasium.utils import seeding
-from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
+from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int
 from sb3_qmix.envs.entities import find_entity_layout
 from sb3_qmix.envs.grid_states import LBF_HEADER, lbf_state_dim
-
-_DictObs = dict[str, np.ndarray]
-_StepReturn = tuple[_DictObs, np.ndarray, np.ndarray, list[dict[str, Any]]]
 
 __all__ = ["VecLbf", "lbf_port_kwargs", "lbf_port_problem"]
 
@@ -54,10 +50,6 @@ _DEFAULTS: dict[str, Any] = {
 _MAKE_OPTIONS = ("disable_env_checker", "time_limit")
 
 
-def _is_int(value: Any) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
 def _is_real(value: Any) -> bool:
     return isinstance(value, numbers.Real) and not isinstance(value, bool)
 
@@ -69,7 +61,7 @@ def _levels(value: Any, count: int, name: str, none_ok: bool = False) -> tuple[n
     items = list(value) if isinstance(value, Iterable) and not isinstance(value, str) else [value] * count
     if len(items) != count:
         return None, f"{name} has {len(items)} entries, lbforaging asserts {count}"
-    if not all(_is_int(v) and v >= 0 for v in items):
+    if not all(is_int(v) and v >= 0 for v in items):
         return None, f"{name}={value!r} must hold non-negative integers"
     return np.array(items, dtype=np.int64), None
 
@@ -93,9 +85,9 @@ def lbf_port_problem(kwargs: Mapping[str, Any]) -> str | None:
     if kw["grid_observation"]:
         return "grid_observation=True (the 3-layer grid observation) is not covered"
     n, F = kw["players"], kw["max_num_food"]
-    if not _is_int(n) or n < 1:
+    if not is_int(n) or n < 1:
         return f"players={n!r} must be a positive integer"
-    if not _is_int(F) or F < 0:
+    if not is_int(F) or F < 0:
         return f"max_num_food={F!r} must be a non-negative integer"
     try:
         rows, cols = (int(v) for v in kw["field_size"])
@@ -121,12 +113,12 @@ def lbf_port_problem(kwargs: Mapping[str, Any]) -> str | None:
         return why or why2
     if fhi is not None and flo is not None and (flo > fhi).any():
         return "min_food_level exceeds max_food_level for some food (lbforaging asserts it)"
-    if not _is_int(kw["sight"]) or kw["sight"] < 0:
+    if not is_int(kw["sight"]) or kw["sight"] < 0:
         return f"sight={kw['sight']!r} must be a non-negative integer"
-    if not _is_int(kw["max_episode_steps"]) or kw["max_episode_steps"] < 1:
+    if not is_int(kw["max_episode_steps"]) or kw["max_episode_steps"] < 1:
         return f"max_episode_steps={kw['max_episode_steps']!r} must be a positive integer"
     limit = kw.get("time_limit")
-    if limit is not None and (not _is_int(limit) or limit < 1):
+    if limit is not None and (not is_int(limit) or limit < 1):
         return f"the gymnasium.make time limit max_episode_steps={limit!r} must be a positive integer"
     if not _is_real(kw["penalty"]):
         return f"penalty={kw['penalty']!r} must be a number"
@@ -182,7 +174,7 @@ def _compact(values: np.ndarray, visible: np.ndarray, fill: np.ndarray) -> np.nd
     return np.where(keep[..., None], moved, fill)
 
 
-class VecLbf(VecEnv):
+class VecLbf(BatchedVecEnv):
     """``n_envs`` level-based foraging fields (lbforaging 2.0, vector observations) stepped as one numpy batch.
 
     Spaces (identical to ``ParallelEnvAdapter`` around ``GymmaParallelEnv(gymnasium.make(id))``),
@@ -249,7 +241,13 @@ class VecLbf(VecEnv):
     :raises ValueError: for a variant the port does not cover (use ``vectorized=False``).
     """
 
-    render_mode: str | None = None
+    actions_fix = "pass 0 (none), 1 (north), 2 (south), 3 (west), 4 (east) or 5 (load)."
+    render_fix = (
+        "build the original env to look at episodes, e.g. "
+        "make_ma_vec_env('lbforaging:Foraging-8x8-2p-2f-coop-v3', vectorized=False, "
+        "env_kwargs=dict(render_mode='rgb_array'))."
+    )
+    worlds_name = "fields"
 
     def __init__(
         self,
@@ -276,15 +274,14 @@ class VecLbf(VecEnv):
         disable_env_checker: bool | None = None,
         **kwargs: Any,
     ) -> None:
-        if not _is_int(n_envs) or n_envs < 1:
+        if not is_int(n_envs) or n_envs < 1:
             raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
         if reward_aggregation not in ("sum", "mean"):
             raise ValueError(
                 f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
                 "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
             )
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
+        self._check_seed(seed)
         given = dict(
             players=players, min_player_level=min_player_level, max_player_level=max_player_level,
             min_food_level=min_food_level, max_food_level=max_food_level, field_size=field_size,
@@ -332,14 +329,12 @@ class VecLbf(VecEnv):
                 "action_mask": spaces.MultiBinary((n, _N_ACTIONS)),
             }
         )
-        self.render_mode = None
-        super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n))
+        super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n), seed)
         metadata: dict[str, Any] = {**self.metadata, "render_fps": 5, "name": "lbforaging", "gym_id": gym_id}
         self.metadata = metadata
         self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
 
         E = self.num_envs
-        self._rngs = [seeding.np_random(None if seed is None else seed + i)[0] for i in range(E)]
         # Players (row, col, level), in env order.
         self._row = np.zeros((E, n), dtype=np.int64)
         self._col = np.zeros((E, n), dtype=np.int64)
@@ -355,7 +350,6 @@ class VecLbf(VecEnv):
         self._slot = np.full((E, self._cells), -1, dtype=np.int64)
         self._spawned = np.zeros(E, dtype=np.int64)  # ForagingEnv._food_spawned
         self._steps = np.zeros(E, dtype=np.int64)
-        self._actions: np.ndarray | None = None
         self._rows = np.arange(E)[:, None]
         # Player order of each observation: itself, then the others in env order.
         self._view_order = np.array([[i] + [j for j in range(n) if j != i] for i in range(n)], dtype=np.int64)
@@ -440,7 +434,7 @@ class VecLbf(VecEnv):
             self._slot[e, cells] = np.arange(count)
         self._spawned[e] = int(self._food_level[e].sum())
 
-    def _observe(self) -> _DictObs:
+    def _observe(self) -> DictObs:
         """The observation batch of the current state.
 
         :return: ``{"obs": (E, n, obs_dim), "state": (E, state_dim), "action_mask": (E, n, 6)}``.
@@ -553,55 +547,14 @@ class VecLbf(VecEnv):
         return rewards
 
     # ------------------------------------------------------------------ VecEnv API
-    def reset(self) -> _DictObs:
-        """Reset every field, using the seeds set by :meth:`seed` (once) where given.
-
-        Options set with ``set_options`` are ignored (lbforaging's reset ignores them too).
-
-        :return: the observation batch (dict of arrays with a leading ``n_envs`` axis).
-        """
-        for e, s in enumerate(self._seeds):
-            if s is not None:
-                self._rngs[e] = seeding.np_random(int(s))[0]
-        self._reset_worlds(np.arange(self.num_envs))
-        self._reset_seeds()
-        self._reset_options()
-        self.reset_infos = [{} for _ in range(self.num_envs)]
-        return self._observe()
-
-    def step_async(self, actions: np.ndarray) -> None:
-        """Store the joint actions for :meth:`step_wait`.
-
-        :param actions: ``(n_envs, n_agents)`` (or ``(n_envs * n_agents,)``) integers in ``[0, 6)``.
-        """
-        a = np.asarray(actions)
-        if a.size != self.num_envs * self.n_agents:
-            raise ValueError(
-                f"Expected {self.num_envs} x {self.n_agents} actions (n_envs x n_agents), got shape {a.shape}. "
-                "Fix: pass one MultiDiscrete action of length n_agents per env."
-            )
-        a = a.reshape(self.num_envs, self.n_agents)
-        if a.dtype.kind not in "iu" and not np.array_equal(a, np.round(a)):
-            raise ValueError("Actions must be integers in [0, 6). Fix: pass integer action indices.")
-        a = a.astype(np.int64)
-        if a.min() < 0 or a.max() >= _N_ACTIONS:
-            raise ValueError(
-                f"Actions must be in [0, {_N_ACTIONS}), got values in [{a.min()}, {a.max()}]. "
-                "Fix: pass 0 (none), 1 (north), 2 (south), 3 (west), 4 (east) or 5 (load)."
-            )
-        self._actions = a
-
-    def step_wait(self) -> _StepReturn:
+    def step_wait(self) -> DictStepReturn:
         """Step every field with the stored actions, auto-resetting finished ones.
 
         :return: observations (dict batch), rewards ``(n_envs,)`` float32, dones ``(n_envs,)`` bool,
             infos (``agent_rewards`` ``(n_agents,)`` float32 and ``TimeLimit.truncated``; finished fields
             also get ``terminal_observation``).
         """
-        if self._actions is None:
-            raise RuntimeError("step_wait() called without step_async(). Fix: call step(actions) or step_async first.")
-        agent_rewards = self._simulate(self._actions).astype(np.float32)
-        self._actions = None
+        agent_rewards = self._simulate(self._pending_actions()).astype(np.float32)
         team = agent_rewards.sum(axis=1)
         if self.reward_aggregation == "mean":
             team /= self.n_agents
@@ -613,109 +566,14 @@ class VecLbf(VecEnv):
         dones = truncated | finished
         obs = self._observe()
         infos: list[dict[str, Any]] = [
-            {"agent_rewards": agent_rewards[e], "TimeLimit.truncated": False} for e in range(self.num_envs)
+            {"agent_rewards": agent_rewards[e], "TimeLimit.truncated": bool(truncated[e])} for e in range(self.num_envs)
         ]
-        if dones.any():
-            done_idx = np.flatnonzero(dones)
-            for e in done_idx:
-                infos[e]["TimeLimit.truncated"] = bool(truncated[e])
-                terminal = {key: value[e].copy() for key, value in obs.items()}
-                if not truncated[e]:  # the adapter leaves terminated agents only the no-op
-                    terminal["action_mask"][:] = 0
-                    terminal["action_mask"][:, NONE] = 1
-                infos[e]["terminal_observation"] = terminal
-            self._reset_worlds(done_idx)
-            obs = self._observe()
+        obs = self._auto_reset(obs, dones, infos)
+        for e in np.flatnonzero(dones & ~truncated):  # the adapter leaves terminated agents only the no-op
+            mask = infos[e]["terminal_observation"]["action_mask"]
+            mask[:] = 0
+            mask[:, NONE] = 1
         return obs, team.astype(np.float32), dones, infos
-
-    def step(self, actions: np.ndarray) -> _StepReturn:
-        """Step every field (``step_async`` then ``step_wait``).
-
-        :param actions: ``(n_envs, n_agents)`` integers in ``[0, 6)``.
-        :return: see :meth:`step_wait`.
-        """
-        self.step_async(actions)
-        return self.step_wait()
-
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:
-        """Seed field ``i`` with ``seed + i`` at the next :meth:`reset` (SB3 >= 2 semantics).
-
-        :param seed: base seed; ``None`` draws a random one.
-        :return: the per-field seeds.
-        """
-        if seed is not None and (not _is_int(seed) or seed < 0):
-            raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
-        return super().seed(None if seed is None else int(seed))
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-    def get_images(self) -> Sequence[np.ndarray | None]:
-        """Rendering is not supported.
-
-        :raises NotImplementedError: always.
-        """
-        raise NotImplementedError(
-            "VecLbf does not render. Fix: build the original env to look at episodes, e.g. "
-            "make_ma_vec_env('lbforaging:Foraging-8x8-2p-2f-coop-v3', vectorized=False, "
-            "env_kwargs=dict(render_mode='rgb_array'))."
-        )
-
-    def render(self, mode: str | None = None) -> np.ndarray | None:
-        """Rendering is not supported.
-
-        :param mode: ignored.
-        :raises NotImplementedError: always.
-        """
-        return self.get_images()  # type: ignore[return-value]
-
-    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
-        """Read an attribute; all fields share one object, so the value is repeated per index.
-
-        :param attr_name: attribute name (e.g. ``"n_agents"``, ``"max_episode_length"``).
-        :param indices: fields to read.
-        :return: one value per index.
-        :raises AttributeError: if the attribute does not exist.
-        """
-        value = getattr(self, attr_name)
-        return [value for _ in self._get_indices(indices)]
-
-    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        """Set an attribute; all fields share it, so ``indices`` must cover every field.
-
-        :param attr_name: attribute name.
-        :param value: new value.
-        :param indices: must be ``None`` or all fields.
-        """
-        if sorted(self._get_indices(indices)) != list(range(self.num_envs)):
-            raise ValueError(
-                "VecLbf fields share their attributes, so set_attr cannot change a subset of them. "
-                "Fix: call set_attr with indices=None."
-            )
-        setattr(self, attr_name, value)
-
-    def env_method(
-        self, method_name: str, *method_args: Any, indices: VecEnvIndices = None, **method_kwargs: Any
-    ) -> list[Any]:
-        """Call a method of this batched env once; the result is repeated per index.
-
-        :param method_name: method name.
-        :param method_args: positional arguments.
-        :param indices: fields the caller asks about.
-        :param method_kwargs: keyword arguments.
-        :return: one (shared) result per index.
-        """
-        result = getattr(self, method_name)(*method_args, **method_kwargs)
-        return [result for _ in self._get_indices(indices)]
-
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
-        """No gymnasium wrappers exist inside.
-
-        :param wrapper_class: wrapper type.
-        :param indices: fields to check.
-        :return: ``False`` per index.
-        """
-        return [False for _ in self._get_indices(indices)]
 
     # ------------------------------------------------------------------ state access
     def get_state(self, env_idx: int) -> dict[str, Any]:
@@ -752,7 +610,7 @@ class VecLbf(VecEnv):
             player, on row 0 or column 0 (lbforaging's loading cannot find it there) or two food
             items with a cell next to both (within 2 steps of each other).
         """
-        if not _is_int(env_idx) or not 0 <= env_idx < self.num_envs:
+        if not is_int(env_idx) or not 0 <= env_idx < self.num_envs:
             raise ValueError(f"env_idx must be in [0, {self.num_envs}), got {env_idx!r}.")
         e = int(env_idx)
         known = {"row", "col", "level", "field", "food_spawned", "steps"}

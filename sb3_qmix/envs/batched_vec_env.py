@@ -2,11 +2,13 @@
 
 A batched port keeps all its worlds in the arrays of one object, so the per-env calls of SB3's
 ``VecEnv`` (attributes, methods, wrappers) have one shared answer, and seeding means re-creating
-one random generator per world. That part is written here once.
+one random generator per world. That part is written here once, with the small helpers the ports
+share (argument checks, the observation space, the team reward, the registry look-up).
 """
 
 from __future__ import annotations
 
+import importlib
 import numbers
 from abc import abstractmethod
 from collections.abc import Sequence
@@ -15,10 +17,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.registration import EnvSpec
 from gymnasium.utils import seeding
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices
 
-__all__ = ["BatchedVecEnv", "DictObs", "DictStepReturn", "is_int"]
+__all__ = ["BatchedVecEnv", "DictObs", "DictStepReturn", "is_int", "registered_spec"]
 
 # Narrower than SB3's VecEnvObs / VecEnvStepReturn: observations are always a dict batch.
 DictObs = dict[str, np.ndarray]
@@ -30,6 +33,28 @@ def is_int(value: Any) -> bool:
     return isinstance(value, numbers.Integral) and not isinstance(value, bool)
 
 
+def registered_spec(gym_id: str, package: str, entry_point: str) -> EnvSpec | None:
+    """The gymnasium spec of ``gym_id`` when ``package`` registers it with ``entry_point``.
+
+    :param gym_id: e.g. ``"rware-tiny-2ag-v2"`` or ``"rware:rware-tiny-2ag-v2"``.
+    :param package: the package whose import registers the ids (e.g. ``"rware"``).
+    :param entry_point: the env the port reproduces (e.g. ``"rware.warehouse:Warehouse"``).
+    :return: the spec, or ``None`` when the id names another module, the package is not
+        installed, or the id is not registered with that entry point.
+    """
+    module, _, name = gym_id.rpartition(":")
+    if module and module.split(".")[0] != package:
+        return None
+    try:
+        importlib.import_module(package)  # registers the ids
+    except ImportError:
+        return None
+    spec = gym.registry.get(name)
+    if spec is None or spec.entry_point != entry_point:
+        return None
+    return spec
+
+
 class BatchedVecEnv(VecEnv):
     """Base of the batched ports: ``n_envs`` worlds held in one object's arrays, stepped as one batch.
 
@@ -39,8 +64,10 @@ class BatchedVecEnv(VecEnv):
     from one ``numpy.random.Generator`` per world in ``self._rngs``, and refuses to render.
     A subclass provides:
 
-    - ``__init__``: check its arguments (the seed with :meth:`_check_seed`), set :attr:`n_agents`
-      and :attr:`n_actions`, then call ``super().__init__(n_envs, observation_space, action_space, seed)``;
+    - ``__init__``: check its arguments (``n_envs``, ``reward_aggregation`` and the seed with
+      :meth:`_check_args`, or one by one), set :attr:`n_agents` and :attr:`n_actions`, then call
+      ``super().__init__(n_envs, observation_space, action_space, seed)`` (the observation space
+      typically from :meth:`_agents_observation_space`);
     - :meth:`_reset_worlds`: start new episodes in some worlds, drawing from ``self._rngs[e]``
       in the original env's order (so that a seeded world replays the original's resets);
     - :meth:`_observe`: the observation batch of the current state;
@@ -60,6 +87,8 @@ class BatchedVecEnv(VecEnv):
     n_agents: int
     #: discrete actions per agent (set by the subclass)
     n_actions: int
+    #: ``"sum"`` or ``"mean"`` (set by a subclass that uses :meth:`_team_reward`)
+    reward_aggregation: str
     #: the end of the error for out-of-range actions: what to pass instead (what the actions mean)
     actions_fix: str = "pass integer action indices in [0, n_actions)."
     #: the end of the error that :meth:`get_images` raises: how to look at episodes instead
@@ -76,11 +105,53 @@ class BatchedVecEnv(VecEnv):
         self._rngs = [seeding.np_random(None if seed is None else seed + i)[0] for i in range(n_envs)]
         self._actions: np.ndarray | None = None  # stored by step_async for step_wait
 
+    @classmethod
+    def _check_args(cls, n_envs: Any, reward_aggregation: Any, seed: Any) -> None:
+        """Check the arguments every port takes, in this order.
+
+        :raises ValueError: see :meth:`_check_n_envs`, :meth:`_check_reward_aggregation`, :meth:`_check_seed`.
+        """
+        cls._check_n_envs(n_envs)
+        cls._check_reward_aggregation(reward_aggregation)
+        cls._check_seed(seed)
+
+    @staticmethod
+    def _check_n_envs(n_envs: Any) -> None:
+        """:raises ValueError: unless ``n_envs`` is a positive integer"""
+        if not is_int(n_envs) or n_envs < 1:
+            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
+
+    @staticmethod
+    def _check_reward_aggregation(reward_aggregation: Any) -> None:
+        """:raises ValueError: unless ``reward_aggregation`` is ``"sum"`` or ``"mean"``"""
+        if reward_aggregation not in ("sum", "mean"):
+            raise ValueError(
+                f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
+                "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
+            )
+
     @staticmethod
     def _check_seed(seed: Any) -> None:
         """:raises ValueError: unless ``seed`` is ``None`` or a non-negative integer"""
         if seed is not None and (not is_int(seed) or seed < 0):
             raise ValueError(f"seed must be None or a non-negative integer, got {seed!r}. Fix: pass e.g. seed=0.")
+
+    def _agents_observation_space(self, obs_dim: int, state_dim: int) -> spaces.Dict:
+        """The observation space of one world, as ``ParallelEnvAdapter`` builds it (needs :attr:`n_agents`, :attr:`n_actions`).
+
+        :param obs_dim: length of one agent's observation.
+        :param state_dim: length of the global state.
+        :return: ``Dict(obs=Box((n_agents, obs_dim)), state=Box((state_dim,)),
+            action_mask=MultiBinary((n_agents, n_actions)))``.
+        """
+        n, n_actions = self.n_agents, self.n_actions
+        return spaces.Dict(
+            {
+                "obs": spaces.Box(-np.inf, np.inf, (n, obs_dim), np.float32),
+                "state": spaces.Box(-np.inf, np.inf, (state_dim,), np.float32),
+                "action_mask": spaces.MultiBinary((n, n_actions)),
+            }
+        )
 
     def _pending_actions(self) -> np.ndarray:
         """:return: the actions stored by :meth:`step_async`, ``(n_envs, n_agents)`` int64, taken (once)
@@ -91,6 +162,15 @@ class BatchedVecEnv(VecEnv):
             raise RuntimeError("step_wait() called without step_async(). Fix: call step(actions) or step_async first.")
         actions, self._actions = self._actions, None
         return actions
+
+    def _team_reward(self, agent_rewards: np.ndarray) -> np.ndarray:
+        """:return: ``(n_envs,)`` float32, the sum of ``agent_rewards`` (``(n_envs, n_agents)``) over the
+        agents, or their mean with ``reward_aggregation="mean"``
+        """
+        team = agent_rewards.sum(axis=1)
+        if self.reward_aggregation == "mean":
+            team /= self.n_agents
+        return team.astype(np.float32)
 
     def _auto_reset(self, obs: DictObs, dones: np.ndarray, infos: list[dict[str, Any]]) -> DictObs:
         """Start new episodes in the finished worlds, as SB3's ``DummyVecEnv`` does.

@@ -20,11 +20,10 @@ import numbers
 from collections.abc import Iterable, Mapping, Sequence
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int
+from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int, registered_spec
 from sb3_qmix.envs.entities import find_entity_layout
 from sb3_qmix.envs.grid_states import LBF_HEADER, lbf_state_dim
 
@@ -138,15 +137,8 @@ def lbf_port_kwargs(gym_id: str, env_kwargs: Mapping[str, Any] | None = None) ->
     :param env_kwargs: the user's keyword arguments (as given to ``gymnasium.make``).
     :return: the merged arguments, or ``None`` when the id is not an lbforaging ``ForagingEnv``.
     """
-    module, _, name = gym_id.rpartition(":")
-    if module and module.split(".")[0] != "lbforaging":
-        return None
-    try:
-        import lbforaging  # noqa: F401  (registers the ids)
-    except ImportError:
-        return None
-    spec = gym.registry.get(name)
-    if spec is None or spec.entry_point != "lbforaging.foraging:ForagingEnv":
+    spec = registered_spec(gym_id, "lbforaging", "lbforaging.foraging:ForagingEnv")
+    if spec is None:
         return None
     user = dict(env_kwargs or {})
     limit = user.pop("max_episode_steps", None)
@@ -274,14 +266,7 @@ class VecLbf(BatchedVecEnv):
         disable_env_checker: bool | None = None,
         **kwargs: Any,
     ) -> None:
-        if not is_int(n_envs) or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
-        if reward_aggregation not in ("sum", "mean"):
-            raise ValueError(
-                f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
-                "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
-            )
-        self._check_seed(seed)
+        self._check_args(n_envs, reward_aggregation, seed)
         given = dict(
             players=players, min_player_level=min_player_level, max_player_level=max_player_level,
             min_food_level=min_food_level, max_food_level=max_food_level, field_size=field_size,
@@ -322,13 +307,7 @@ class VecLbf(BatchedVecEnv):
         self._per_player = 3 if self.observe_agent_levels else 2
         self.obs_dim = 3 * F + self._per_player * n
         self.state_dim = lbf_state_dim(n, F)
-        observation_space = spaces.Dict(
-            {
-                "obs": spaces.Box(-np.inf, np.inf, (n, self.obs_dim), np.float32),
-                "state": spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                "action_mask": spaces.MultiBinary((n, _N_ACTIONS)),
-            }
-        )
+        observation_space = self._agents_observation_space(self.obs_dim, self.state_dim)
         super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n), seed)
         metadata: dict[str, Any] = {**self.metadata, "render_fps": 5, "name": "lbforaging", "gym_id": gym_id}
         self.metadata = metadata
@@ -548,16 +527,13 @@ class VecLbf(BatchedVecEnv):
 
     # ------------------------------------------------------------------ VecEnv API
     def step_wait(self) -> DictStepReturn:
-        """Step every field with the stored actions, auto-resetting finished ones.
+        """Step every field with the stored actions; a field whose food is all collected, or that reached a limit, starts anew.
 
-        :return: observations (dict batch), rewards ``(n_envs,)`` float32, dones ``(n_envs,)`` bool,
-            infos (``agent_rewards`` ``(n_agents,)`` float32 and ``TimeLimit.truncated``; finished fields
-            also get ``terminal_observation``).
+        :return: observations (dict batch), team rewards ``(n_envs,)`` float32, dones ``(n_envs,)`` bool and
+            infos: ``agent_rewards`` ``(n_agents,)`` float32, ``TimeLimit.truncated``, and in finished fields
+            ``terminal_observation``, whose mask allows only NONE when the food was all collected.
         """
         agent_rewards = self._simulate(self._pending_actions()).astype(np.float32)
-        team = agent_rewards.sum(axis=1)
-        if self.reward_aggregation == "mean":
-            team /= self.n_agents
         finished = ~(self._food_level > 0).any(axis=1)  # field.sum() == 0
         at_limit = self._steps >= self.max_episode_steps
         cut = self._steps >= self.time_limit if self.time_limit is not None else np.zeros_like(finished)
@@ -573,7 +549,7 @@ class VecLbf(BatchedVecEnv):
             mask = infos[e]["terminal_observation"]["action_mask"]
             mask[:] = 0
             mask[:, NONE] = 1
-        return obs, team.astype(np.float32), dones, infos
+        return obs, self._team_reward(agent_rewards), dones, infos
 
     # ------------------------------------------------------------------ state access
     def get_state(self, env_idx: int) -> dict[str, Any]:

@@ -16,11 +16,10 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int
+from sb3_qmix.envs.batched_vec_env import BatchedVecEnv, DictObs, DictStepReturn, is_int, registered_spec
 from sb3_qmix.envs.entities import find_entity_layout
 from sb3_qmix.envs.grid_states import RWARE_HEADER, RWARE_LAYERS, RWARE_PER_AGENT, rware_state_dim
 from sb3_qmix.envs.rware_moves import resolve_moves
@@ -113,15 +112,8 @@ def rware_port_kwargs(gym_id: str, env_kwargs: Mapping[str, Any] | None = None) 
     :param env_kwargs: the user's keyword arguments (as given to ``gymnasium.make``).
     :return: the merged arguments, or ``None`` when the id is not an rware ``Warehouse``.
     """
-    module, _, name = gym_id.rpartition(":")
-    if module and module.split(".")[0] != "rware":
-        return None
-    try:
-        import rware  # noqa: F401  (registers the ids)
-    except ImportError:
-        return None
-    spec = gym.registry.get(name)
-    if spec is None or spec.entry_point != "rware.warehouse:Warehouse":
+    spec = registered_spec(gym_id, "rware", "rware.warehouse:Warehouse")
+    if spec is None:
         return None
     return {**dict(spec.kwargs), **dict(env_kwargs or {})}
 
@@ -199,14 +191,7 @@ class VecRware(BatchedVecEnv):
         gym_id: str | None = None,
         **kwargs: Any,
     ) -> None:
-        if not is_int(n_envs) or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
-        if reward_aggregation not in ("sum", "mean"):
-            raise ValueError(
-                f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
-                "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
-            )
-        self._check_seed(seed)
+        self._check_args(n_envs, reward_aggregation, seed)
         given = dict(
             shelf_columns=shelf_columns, column_height=column_height, shelf_rows=shelf_rows, n_agents=n_agents,
             msg_bits=msg_bits, sensor_range=sensor_range, request_queue_size=request_queue_size,
@@ -256,13 +241,7 @@ class VecRware(BatchedVecEnv):
 
         self.obs_dim = 8 + 7 * (2 * r + 1) ** 2
         self.state_dim = rware_state_dim(n, H, W)
-        observation_space = spaces.Dict(
-            {
-                "obs": spaces.Box(-np.inf, np.inf, (n, self.obs_dim), np.float32),
-                "state": spaces.Box(-np.inf, np.inf, (self.state_dim,), np.float32),
-                "action_mask": spaces.MultiBinary((n, _N_ACTIONS)),
-            }
-        )
+        observation_space = self._agents_observation_space(self.obs_dim, self.state_dim)
         super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n), seed)
         self.metadata = {**self.metadata, "name": "rware", "gym_id": gym_id}
         self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
@@ -496,16 +475,13 @@ class VecRware(BatchedVecEnv):
             also get ``terminal_observation``).
         """
         agent_rewards = self._simulate(self._pending_actions()).astype(np.float32)
-        team = agent_rewards.sum(axis=1)
-        if self.reward_aggregation == "mean":
-            team /= self.n_agents
         dones = self._done()
         obs = self._observe()
         infos: list[dict[str, Any]] = [  # rware's only episode ends are its limits: truncations
             {"agent_rewards": agent_rewards[e], "TimeLimit.truncated": bool(dones[e])} for e in range(self.num_envs)
         ]
         obs = self._auto_reset(obs, dones, infos)
-        return obs, team.astype(np.float32), dones, infos
+        return obs, self._team_reward(agent_rewards), dones, infos
 
     # ------------------------------------------------------------------ state access
     def get_state(self, env_idx: int) -> dict[str, Any]:

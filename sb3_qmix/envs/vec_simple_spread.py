@@ -96,8 +96,7 @@ class VecSimpleSpread(BatchedVecEnv):
         reward_aggregation: str = "sum",
         seed: int | None = None,
     ) -> None:
-        if not is_int(n_envs) or n_envs < 1:
-            raise ValueError(f"n_envs must be a positive integer, got {n_envs!r}. Fix: pass e.g. n_envs=8.")
+        self._check_n_envs(n_envs)
         if not is_int(N) or N < 1:
             raise ValueError(f"N (number of agents and landmarks) must be a positive integer, got {N!r}. Fix: pass e.g. N=3.")
         if not _is_real(local_ratio) or not 0.0 <= float(local_ratio) <= 1.0:
@@ -109,11 +108,7 @@ class VecSimpleSpread(BatchedVecEnv):
             raise ValueError(
                 f"max_cycles must be a positive integer (steps per episode), got {max_cycles!r}. Fix: pass e.g. max_cycles=25."
             )
-        if reward_aggregation not in ("sum", "mean"):
-            raise ValueError(
-                f"reward_aggregation must be 'sum' or 'mean', got {reward_aggregation!r}. "
-                "Fix: pass reward_aggregation='sum' (team total) or 'mean' (per-agent average)."
-            )
+        self._check_reward_aggregation(reward_aggregation)
         self._check_seed(seed)
 
         n_envs, N = int(n_envs), int(N)
@@ -135,13 +130,7 @@ class VecSimpleSpread(BatchedVecEnv):
             layout += [("agent", n_others, 2), ("comm", n_others, _DIM_C)]
         self.entity_layout = tuple(layout)
 
-        observation_space = spaces.Dict(
-            {
-                "obs": spaces.Box(-np.inf, np.inf, (N, self.obs_dim), np.float32),
-                "state": spaces.Box(-np.inf, np.inf, (N * self.obs_dim,), np.float32),
-                "action_mask": spaces.MultiBinary((N, _N_ACTIONS)),
-            }
-        )
+        observation_space = self._agents_observation_space(self.obs_dim, N * self.obs_dim)
         action_space = spaces.MultiDiscrete([_N_ACTIONS] * N)
         super().__init__(n_envs, observation_space, action_space, seed)
         # VecEnv.__init__ replaces `metadata`; the name lets planners find their task adapter (get_task).

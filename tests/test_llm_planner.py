@@ -291,7 +291,7 @@ def test_default_model_plans_offline() -> None:
     assert actions.shape == (2, 3) and actions[0, 0] in (1, 2)
     assert planner.invalid_rate == 0.0
     prefix, state = planner.prompt_ids(planner.prompts_for(obs["obs"])[0])
-    assert len(state) < 160  # compact: the per-step part of an N=3 prompt
+    assert len(state) < 180  # compact: the per-step part of an N=3 prompt (171 tokens in hundredths, as shipped)
     # the prefix cache is exact in float32 (in bfloat16 rounding differs by ~1%)
     exact = LLMPlanner(planner.model.float(), planner.tokenizer)
     cached = exact.action_logits(obs)

@@ -7,8 +7,14 @@ Reads ``RUNS/<arm>/seed_<n>/{result.json, eval.csv}`` (what ``sb3-qmix benchmark
 arm it prints the final return (``final_episodes`` greedy episodes) per seed and its mean, the
 paired difference against ``--baseline`` over the seeds both have (mean and 95% t-interval),
 and, from the evaluation curves, the first step at which the arm's seed-mean curve reaches the
-baseline's final mean return ("steps to match"). ``--pairs A:B`` adds more paired differences
-(A minus B). Arms with fewer finished seeds are compared on the seeds they share.
+baseline's final mean return ("steps to match"), and the expert's cost per run (mean expert
+calls, ``n_queries``, and planner seconds). ``--pairs A:B`` adds more paired differences (A minus
+B). ``--gain-share A:B`` prints how much of B's gain over the baseline A keeps,
+``mean(A - base) / mean(B - base)`` over the seeds all three share, with a 95% bootstrap interval
+over those seeds. Arms with fewer finished seeds are compared on the seeds they share.
+
+    python benchmarks/paired.py runs/lbf_query_efficiency_suite --baseline lbf_qmix \
+        --pairs lbf_gate05_std:lbf_gate05_random --gain-share lbf_gate05_std:lbf_qmix_expert
 """
 
 from __future__ import annotations
@@ -34,6 +40,8 @@ def load(runs_dir: Path) -> dict[str, dict[int, dict]]:
             "steps": np.array([int(r["timesteps"]) for r in rows]),
             "curve": np.array([float(r["mean_return"]) for r in rows]),
             "query_rate": result.get("query_rate"),
+            "n_queries": result.get("n_queries"),
+            "planner_seconds": result.get("planner_seconds"),
         }
     return arms
 
@@ -46,6 +54,31 @@ def paired(a: dict[int, dict], b: dict[int, dict]) -> tuple[float, float, int]:
         return float(diffs.mean()) if len(diffs) else float("nan"), float("nan"), len(diffs)
     half = stats.t.ppf(0.975, len(diffs) - 1) * diffs.std(ddof=1) / np.sqrt(len(diffs))
     return float(diffs.mean()), float(half), len(diffs)
+
+
+def gain_share(a: dict[int, dict], b: dict[int, dict], base: dict[int, dict], seed: int = 0) -> tuple[float, float, float, int]:
+    """``mean(a - base) / mean(b - base)`` over the seeds all three share, a 95% bootstrap interval over
+    those seeds (10,000 resamples; resamples whose denominator is 0 are dropped), and the seed count."""
+    seeds = sorted(set(a) & set(b) & set(base))
+    gain_a = np.array([a[s]["final"] - base[s]["final"] for s in seeds])
+    gain_b = np.array([b[s]["final"] - base[s]["final"] for s in seeds])
+    if not seeds or gain_b.mean() == 0:
+        return float("nan"), float("nan"), float("nan"), len(seeds)
+    rng = np.random.default_rng(seed)
+    picks = rng.integers(0, len(seeds), size=(10_000, len(seeds)))
+    num, den = gain_a[picks].mean(axis=1), gain_b[picks].mean(axis=1)
+    ratios = num[den != 0] / den[den != 0]
+    low, high = np.percentile(ratios, [2.5, 97.5])
+    return float(gain_a.mean() / gain_b.mean()), float(low), float(high), len(seeds)
+
+
+def cost(arm: dict[int, dict]) -> str:
+    """Mean expert calls and planner seconds per run, ``-`` where the runs record none."""
+    calls = [run["n_queries"] for run in arm.values() if run.get("n_queries") is not None]
+    secs = [run["planner_seconds"] for run in arm.values() if run.get("planner_seconds") is not None]
+    if not calls:
+        return "- | -"
+    return f"{np.mean(calls):,.0f} | {np.mean(secs):.1f}" if secs else f"{np.mean(calls):,.0f} | -"
 
 
 def steps_to_match(arm: dict[int, dict], target: float) -> int | None:
@@ -63,6 +96,9 @@ def main() -> None:
     parser.add_argument("--baseline", default="plain")
     parser.add_argument("--arms", nargs="+", default=None, help="arms to compare (default: all)")
     parser.add_argument("--pairs", nargs="*", default=[], metavar="A:B", help="extra paired differences A - B")
+    parser.add_argument(
+        "--gain-share", nargs="*", default=[], metavar="A:B", help="share of B's gain over the baseline that A keeps"
+    )
     args = parser.parse_args()
     data = load(args.runs_dir)
     if args.baseline not in data:
@@ -73,22 +109,32 @@ def main() -> None:
     # one decimal for simple_spread's returns (tens), three for returns within [0, 1] (LBF, RWARE tiny)
     d = 1 if max(abs(arm[s]["final"]) for arm in data.values() for s in arm) >= 1 else 3
     print(f"\n{args.runs_dir}: baseline {args.baseline!r}, final mean {base_final:.{d}f} over {len(base)} seeds\n")
-    print(f"| arm | seeds | final return per seed | mean | minus {args.baseline} (95% CI) | steps to match |")
-    print("|---|---|---|---|---|---|")
+    print(
+        f"| arm | seeds | final return per seed | mean | minus {args.baseline} (95% CI) | steps to match "
+        "| expert calls per run | planner s per run |"
+    )
+    print("|---|---|---|---|---|---|---|---|")
     for name in [args.baseline, *arms]:
         arm = data.get(name)
         if not arm:
-            print(f"| {name} | 0 | - | - | - | - |")
+            print(f"| {name} | 0 | - | - | - | - | - | - |")
             continue
         finals = " / ".join(f"{arm[s]['final']:.{d}f}" for s in sorted(arm))
         mean = np.mean([run["final"] for run in arm.values()])
         diff = "-" if name == args.baseline else "{:+.{d}f} ± {:.{d}f} (n={})".format(*paired(arm, base), d=d)
         match = steps_to_match(arm, base_final)
-        print(f"| {name} | {len(arm)} | {finals} | {mean:.{d}f} | {diff} | {'-' if match is None else f'{match:,}'} |")
+        steps = "-" if match is None else f"{match:,}"
+        print(f"| {name} | {len(arm)} | {finals} | {mean:.{d}f} | {diff} | {steps} | {cost(arm)} |")
     for pair in args.pairs:
         a, b = pair.split(":")
         if a in data and b in data:
             print("\n{} minus {}: {:+.{d}f} ± {:.{d}f} (95% t-interval, n={})".format(a, b, *paired(data[a], data[b]), d=d))
+    for pair in args.gain_share:
+        a, b = pair.split(":")
+        if a in data and b in data:
+            share, low, high, n = gain_share(data[a], data[b], base)
+            print(f"\n{a} keeps {share:.0%} of {b}'s gain over {args.baseline} (95% bootstrap over seeds "
+                  f"{low:.0%} to {high:.0%}, n={n})")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -7,9 +7,10 @@
 #   lbf_gate05_std       the same gate at 5% (target_query_rate and budget 0.05)
 #   lbf_gate05_gap       the action-gap gate at 5%
 #   lbf_gate05_random    the same budget on steps drawn uniformly at random (the control)
-#   sb3-qmix benchmark examples/configs/lbf_query_efficiency_suite.yaml --total-timesteps 200000 --workers 2
+#   sb3-qmix benchmark examples/configs/lbf_query_efficiency_suite.yaml --workers 2
 #   python benchmarks/paired.py runs/lbf_query_efficiency_suite --baseline lbf_qmix \
-#       --pairs lbf_gate05_std:lbf_gate05_random lbf_gate05_gap:lbf_gate05_random
+#       --pairs lbf_gate05_std:lbf_gate05_random lbf_gate05_gap:lbf_gate05_random \
+#       --gain-share lbf_gate05_std:lbf_qmix_expert lbf_gate05_gap:lbf_qmix_expert
 description: the gate at 20% and 5% of steps against a random 5% on LBF 8x8-2p-2f-coop
 seeds: 5
 overrides: {total_timesteps: 200_000, n_envs: 8, vectorized: false}

@@ -217,8 +217,25 @@ class VecRware(BatchedVecEnv):
         self.normalised_coordinates = bool(normalised_coordinates)
         self.reward_aggregation = reward_aggregation
         self.possible_agents = [f"agent_{i}" for i in range(n)]
+        highway = self._build_layout(shelf_columns, column_height, shelf_rows, request_queue_size)
 
-        # Layout (Warehouse._make_layout_from_params).
+        self.obs_dim = 8 + 7 * (2 * r + 1) ** 2
+        self.state_dim = rware_state_dim(n, *self.grid_size)
+        observation_space = self._agents_observation_space(self.obs_dim, self.state_dim)
+        super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n), seed)
+        self.metadata = {**self.metadata, "name": "rware", "gym_id": gym_id}
+        self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
+        self._build_padded_grids(highway)
+        self._allocate_world_state()
+        self._build_state_constants(highway)
+        self._build_move_tables()
+
+    # ------------------------------------------------------------------ construction
+    def _build_layout(self, shelf_columns: int, column_height: int, shelf_rows: int, request_queue_size: int) -> np.ndarray:
+        """Build the grid's highways, goals and shelf homes (``Warehouse._make_layout_from_params``); check the queue fits.
+
+        :return: ``(H, W)`` bool, the highway cells.
+        """
         H, W = (column_height + 1) * shelf_rows + 2, 3 * shelf_columns + 1
         self.grid_size = (H, W)
         ys, xs = np.indices((H, W))
@@ -238,15 +255,12 @@ class VecRware(BatchedVecEnv):
                 "Fix: request at most as many shelves as there are."
             )
         self._home_x, self._home_y = shelf_x.astype(np.int64), shelf_y.astype(np.int64)
+        return highway
 
-        self.obs_dim = 8 + 7 * (2 * r + 1) ** 2
-        self.state_dim = rware_state_dim(n, H, W)
-        observation_space = self._agents_observation_space(self.obs_dim, self.state_dim)
-        super().__init__(int(n_envs), observation_space, spaces.MultiDiscrete([_N_ACTIONS] * n), seed)
-        self.metadata = {**self.metadata, "name": "rware", "gym_id": gym_id}
-        self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
-
-        E = self.num_envs
+    def _build_padded_grids(self, highway: np.ndarray) -> None:
+        """Build the per-world flat grids, padded by the sensor range, and the sensor window's offsets."""
+        H, W = self.grid_size
+        r, E = self.sensor_range, self.num_envs
         # Grids padded by the sensor range, flattened per world: cell (x, y) is (y + r) * Wp + x + r.
         self._Hp, self._Wp = H + 2 * r, W + 2 * r
         self._cells = self._Hp * self._Wp
@@ -258,7 +272,10 @@ class VecRware(BatchedVecEnv):
         self._highway_flat = self._highway_pad.reshape(-1)
         dy, dx = np.divmod(np.arange((2 * r + 1) ** 2), 2 * r + 1)
         self._window = (dy - r) * self._Wp + (dx - r)  # (K,) sensor cells, row-major like rware's slice
-        # World state.
+
+    def _allocate_world_state(self) -> None:
+        """Allocate the robots', shelves' and episodes' state arrays of every world."""
+        E, n, S = self.num_envs, self.n_agents, self.n_shelves
         self._x = np.zeros((E, n), dtype=np.int64)
         self._y = np.zeros((E, n), dtype=np.int64)
         self._dir = np.zeros((E, n), dtype=np.int64)
@@ -271,7 +288,11 @@ class VecRware(BatchedVecEnv):
         self._steps = np.zeros(E, dtype=np.int64)
         self._inactive = np.zeros(E, dtype=np.int64)
         self._mask = np.ones((E, n, _N_ACTIONS), dtype=np.int8)
-        # Constant parts of the global state.
+
+    def _build_state_constants(self, highway: np.ndarray) -> None:
+        """Build the constant parts of the global state (size, highways, goals) and the goal and inner cells."""
+        H, W = self.grid_size
+        r, n = self.sensor_range, self.n_agents
         self._state_const = np.zeros(self.state_dim, dtype=np.float32)
         self._state_const[0], self._state_const[1] = H, W
         layers = self._state_const[RWARE_HEADER + RWARE_PER_AGENT * n :].reshape(len(RWARE_LAYERS), H, W)
@@ -280,6 +301,11 @@ class VecRware(BatchedVecEnv):
             layers[3, gy, gx] = 1.0
         self._goal_cells = [(gy + r) * self._Wp + gx + r for gx, gy in self.goals]
         self._inner = np.add.outer(np.arange(r, r + H) * self._Wp, np.arange(r, r + W)).reshape(-1)  # (H*W,)
+
+    def _build_move_tables(self) -> None:
+        """Build each padded cell's coordinates and FORWARD targets, and the lookup tables' row offsets."""
+        H, W = self.grid_size
+        r, E, n, S = self.sensor_range, self.num_envs, self.n_agents, self.n_shelves
         # Per padded cell: its (x, y) and the cell FORWARD reaches in each direction (clamped to the grid,
         # as Agent.req_location does).
         cy, cx = np.divmod(np.arange(self._cells), self._Wp)

@@ -298,11 +298,7 @@ class VecLbf(BatchedVecEnv):
         self.penalty = float(penalty)
         self.reward_aggregation = reward_aggregation
         self.possible_agents = [f"agent_{i}" for i in range(n)]
-        settings = ((min_player_level, n), (max_player_level, n), (min_food_level, F))
-        lo, hi, food_lo = (_levels(value, count, "")[0] for value, count in settings)
-        assert lo is not None and hi is not None and food_lo is not None  # (checked by lbf_port_problem)
-        self._min_player_level, self._max_player_level, self._min_food_level = lo, hi, food_lo
-        self._max_food_level = _levels(max_food_level, F, "", none_ok=True)[0]
+        self._store_levels(min_player_level, max_player_level, min_food_level, max_food_level)
 
         self._per_player = 3 if self.observe_agent_levels else 2
         self.obs_dim = 3 * F + self._per_player * n
@@ -312,8 +308,22 @@ class VecLbf(BatchedVecEnv):
         metadata: dict[str, Any] = {**self.metadata, "render_fps": 5, "name": "lbforaging", "gym_id": gym_id}
         self.metadata = metadata
         self.entity_layout = find_entity_layout(self, self.obs_dim, n)  # what ParallelEnvAdapter finds
+        self._allocate_field_state()
 
-        E = self.num_envs
+    # ------------------------------------------------------------------ construction
+    def _store_levels(self, min_player_level: Any, max_player_level: Any, min_food_level: Any, max_food_level: Any) -> None:
+        """Store the level bounds as arrays, one entry per player or food (``lbf_port_problem`` checked them)."""
+        n, F = self.n_agents, self.n_food
+        settings = ((min_player_level, n), (max_player_level, n), (min_food_level, F))
+        lo, hi, food_lo = (_levels(value, count, "")[0] for value, count in settings)
+        assert lo is not None and hi is not None and food_lo is not None  # (checked by lbf_port_problem)
+        self._min_player_level, self._max_player_level, self._min_food_level = lo, hi, food_lo
+        self._max_food_level = _levels(max_food_level, F, "", none_ok=True)[0]
+
+    def _allocate_field_state(self) -> None:
+        """Allocate the players', food's and episodes' state arrays of every field, and the observation tables."""
+        E, n, F = self.num_envs, self.n_agents, self.n_food
+        R, C = self.field_size
         # Players (row, col, level), in env order.
         self._row = np.zeros((E, n), dtype=np.int64)
         self._col = np.zeros((E, n), dtype=np.int64)

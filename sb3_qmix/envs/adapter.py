@@ -144,6 +144,28 @@ class ParallelEnvAdapter(gym.Env):
         check_seeding: bool = True,
     ) -> None:
         super().__init__()
+        self._check_env(parallel_env, reward_aggregation)
+        self.parallel_env = parallel_env
+        self.reward_aggregation = reward_aggregation
+        self.possible_agents: list[str] = list(parallel_env.possible_agents)
+        self.n_agents = len(self.possible_agents)
+        if self.n_agents == 0:
+            raise ValueError("The env has no agents (`possible_agents` is empty).")
+        self._read_agent_spaces(parallel_env)
+        self._read_state_space(parallel_env)
+        self._build_spaces()
+        self.render_mode = getattr(parallel_env, "render_mode", None)
+        self.max_episode_length = find_episode_limit(parallel_env)
+        self.entity_layout = entity_layout or find_entity_layout(parallel_env, self.obs_dim, self.n_agents)
+        self._live: list[bool] = [False] * self.n_agents
+        self._terminated: list[bool] = [False] * self.n_agents
+        self.check_seeding = check_seeding
+        self.ignores_seed: bool | None = None  # set by the first seeded reset when check_seeding
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def _check_env(parallel_env: Any, reward_aggregation: str) -> None:
+        """Check that ``parallel_env`` is a ParallelEnv and the aggregation is known; warn when the env is competitive."""
         if isinstance(parallel_env, AECEnv):
             raise TypeError(
                 "ParallelEnvAdapter needs a PettingZoo ParallelEnv, got an AEC env "
@@ -165,15 +187,11 @@ class ParallelEnvAdapter(gym.Env):
                 f"{competitive}. The adapter sums every agent's reward into one team reward, which QMIX "
                 "maximises: opposing rewards cancel out, so the learned policy serves no side. Fix: use a "
                 "cooperative env (e.g. simple_spread, simple_reference, simple_speaker_listener).",
-                stacklevel=2,
+                stacklevel=3,
             )
-        self.parallel_env = parallel_env
-        self.reward_aggregation = reward_aggregation
-        self.possible_agents: list[str] = list(parallel_env.possible_agents)
-        self.n_agents = len(self.possible_agents)
-        if self.n_agents == 0:
-            raise ValueError("The env has no agents (`possible_agents` is empty).")
 
+    def _read_agent_spaces(self, parallel_env: ParallelEnv) -> None:
+        """Read each agent's action count and observation size (checking the actions are Discrete), and the padded sizes."""
         self._obs_dims: list[int] = []
         self._n_actions: list[int] = []
         self._obs_spaces: list[spaces.Space] = []  # each agent's observation space, without its action mask
@@ -195,6 +213,8 @@ class ParallelEnvAdapter(gym.Env):
         self.n_actions = max(self._n_actions)
         self.heterogeneous = len(set(self._obs_dims)) > 1 or len(set(self._n_actions)) > 1
 
+    def _read_state_space(self, parallel_env: ParallelEnv) -> None:
+        """Read the global state's size from the env's ``state_space``, else the concatenated observations."""
         self._state_dim = self.n_agents * self.obs_dim
         state_space = getattr(parallel_env, "state_space", None)
         self._env_has_state = isinstance(state_space, spaces.Box)
@@ -208,6 +228,8 @@ class ParallelEnvAdapter(gym.Env):
             and self._state_dim == self.n_agents * self.obs_dim
         )
 
+    def _build_spaces(self) -> None:
+        """Build the team's observation and action spaces and the mask of the actions each agent really has."""
         self.observation_space = spaces.Dict(
             {
                 "obs": spaces.Box(-np.inf, np.inf, (self.n_agents, self.obs_dim), np.float32),
@@ -220,13 +242,6 @@ class ParallelEnvAdapter(gym.Env):
         self._static_mask = np.zeros((self.n_agents, self.n_actions), dtype=np.int8)
         for i, n in enumerate(self._n_actions):
             self._static_mask[i, :n] = 1
-        self.render_mode = getattr(parallel_env, "render_mode", None)
-        self.max_episode_length = find_episode_limit(parallel_env)
-        self.entity_layout = entity_layout or find_entity_layout(parallel_env, self.obs_dim, self.n_agents)
-        self._live: list[bool] = [False] * self.n_agents
-        self._terminated: list[bool] = [False] * self.n_agents
-        self.check_seeding = check_seeding
-        self.ignores_seed: bool | None = None  # set by the first seeded reset when check_seeding
 
     @property
     def agent_obs_dims(self) -> list[int]:

@@ -191,38 +191,91 @@ def make_ma_vec_env(
         raise ValueError(f"n_envs must be >= 1, got {n_envs}.")
     port = _grid_port(env, env_kwargs) if isinstance(env, str) and vectorized is not False else None
     if port is not None:
-        port_cls, family, port_kwargs, problem = port
-        if problem is None and (vec_env_cls is not None or vec_env_kwargs):
-            problem = f"{port_cls.__name__} is its own VecEnv (vec_env_cls and vec_env_kwargs do not apply)"
-        if problem is None:
-            vec: VecEnv = port_cls(
-                n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, gym_id=env.rpartition(":")[2],
-                **port_kwargs,
-            )  # fmt: skip
-            return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
-        if vectorized:
-            raise ValueError(
-                f"vectorized=True, but {port_cls.__name__} cannot build {env!r} with these arguments: {problem}. "
-                f"Fix: pass vectorized=False (or leave it unset) to step the original {family} env."
-            )
-        warnings.warn(f"{env}: {problem}, so the original {family} env is used (vectorized=False).", stacklevel=2)
+        vec = _port_vec_env(env, port, n_envs, seed, reward_aggregation, monitor_dir, vec_env_cls, vec_env_kwargs, vectorized)
+        if vec is not None:
+            return vec
     elif vectorized:
-        if not is_simple_spread(env):
-            raise ValueError(
-                f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))} and the "
-                f"registered rware and lbforaging ids ('rware:rware-tiny-2ag-v2', "
-                f"'lbforaging:Foraging-8x8-2p-2f-coop-v3', ...), got {env!r}. "
-                "Fix: drop vectorized=True to step the env itself."
-            )
-        kwargs = dict(env_kwargs or {})
-        if kwargs.pop("continuous_actions", False):
-            raise ValueError("VecSimpleSpread has discrete actions only. Fix: drop continuous_actions=True.")
-        vec = VecSimpleSpread(n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, **kwargs)
-        return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
+        return _simple_spread_vec_env(env, n_envs, seed, env_kwargs, reward_aggregation, monitor_dir)
     ready = is_parallel_env(env) or isinstance(env, AECEnv)
     if ready and n_envs > 1:
         raise ValueError("A ready env instance can fill only one slot. Fix: pass its name or factory for n_envs > 1.")
     factory = env if ready else env_factory(env)
+    return _slot_vec_env(factory, n_envs, seed, env_kwargs, vec_env_cls, reward_aggregation, monitor_dir, vec_env_kwargs)
+
+
+def _vec_monitor(vec: VecEnv, monitor_dir: str | None) -> VecMonitor:
+    """Wrap a batched port in ``VecMonitor`` (its CSV file goes to ``monitor_dir`` when one is given)."""
+    return VecMonitor(vec, filename=os.path.join(monitor_dir, "vec") if monitor_dir else None)
+
+
+def _port_vec_env(
+    env: str,
+    port: tuple[type[VecRware] | type[VecLbf], str, dict[str, Any], str | None],
+    n_envs: int,
+    seed: int | None,
+    reward_aggregation: str,
+    monitor_dir: str | None,
+    vec_env_cls: type[DummyVecEnv] | type[SubprocVecEnv] | None,
+    vec_env_kwargs: dict[str, Any] | None,
+    vectorized: bool | None,
+) -> VecEnv | None:
+    """Build the grid world's batched port; ``None`` (after a warning) where the original env is used instead.
+
+    :raises ValueError: with ``vectorized=True`` where the port cannot build ``env`` with these arguments.
+    """
+    port_cls, family, port_kwargs, problem = port
+    if problem is None and (vec_env_cls is not None or vec_env_kwargs):
+        problem = f"{port_cls.__name__} is its own VecEnv (vec_env_cls and vec_env_kwargs do not apply)"
+    if problem is None:
+        vec: VecEnv = port_cls(
+            n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, gym_id=env.rpartition(":")[2],
+            **port_kwargs,
+        )  # fmt: skip
+        return _vec_monitor(vec, monitor_dir)
+    if vectorized:
+        raise ValueError(
+            f"vectorized=True, but {port_cls.__name__} cannot build {env!r} with these arguments: {problem}. "
+            f"Fix: pass vectorized=False (or leave it unset) to step the original {family} env."
+        )
+    # stacklevel 3: the caller of make_ma_vec_env
+    warnings.warn(f"{env}: {problem}, so the original {family} env is used (vectorized=False).", stacklevel=3)
+    return None
+
+
+def _simple_spread_vec_env(
+    env: EnvSpec,
+    n_envs: int,
+    seed: int | None,
+    env_kwargs: dict[str, Any] | None,
+    reward_aggregation: str,
+    monitor_dir: str | None,
+) -> VecEnv:
+    """Build :class:`VecSimpleSpread` for ``vectorized=True``, checking ``env`` is simple_spread with discrete actions."""
+    if not is_simple_spread(env):
+        raise ValueError(
+            f"vectorized=True is only available for {' or '.join(map(repr, SIMPLE_SPREAD_NAMES))} and the "
+            f"registered rware and lbforaging ids ('rware:rware-tiny-2ag-v2', "
+            f"'lbforaging:Foraging-8x8-2p-2f-coop-v3', ...), got {env!r}. "
+            "Fix: drop vectorized=True to step the env itself."
+        )
+    kwargs = dict(env_kwargs or {})
+    if kwargs.pop("continuous_actions", False):
+        raise ValueError("VecSimpleSpread has discrete actions only. Fix: drop continuous_actions=True.")
+    vec = VecSimpleSpread(n_envs=n_envs, reward_aggregation=reward_aggregation, seed=seed, **kwargs)
+    return _vec_monitor(vec, monitor_dir)
+
+
+def _slot_vec_env(
+    factory: Any,
+    n_envs: int,
+    seed: int | None,
+    env_kwargs: dict[str, Any] | None,
+    vec_env_cls: type[DummyVecEnv] | type[SubprocVecEnv] | None,
+    reward_aggregation: str,
+    monitor_dir: str | None,
+    vec_env_kwargs: dict[str, Any] | None,
+) -> VecEnv:
+    """Build the VecEnv of one original env per slot, each a :class:`ParallelEnvAdapter` in ``Monitor``."""
     # Build one env now so bad specs fail here with a clear message, not in a subprocess.
     first = ParallelEnvAdapter(make_parallel_env(factory, env_kwargs), reward_aggregation=reward_aggregation)
 

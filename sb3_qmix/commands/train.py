@@ -159,20 +159,10 @@ def run(args: argparse.Namespace) -> int:
     import torch as th
     from stable_baselines3.common.callbacks import BaseCallback
 
-    from sb3_qmix.experiments.build import make_eval_env, make_expert_callback, make_model
-    from sb3_qmix.experiments.evaluation import EvalCurveCallback, mean_return, scripted_reference
-    from sb3_qmix.experiments.tensorboard import TENSORBOARD_MISSING, tensorboard_available
-    from sb3_qmix.planners import RandomPlanner
+    from sb3_qmix.experiments.build import make_expert_callback, make_model
 
     th.set_num_threads(args.threads)
-    os.makedirs(args.log_dir, exist_ok=True)
-    path = os.path.join(args.log_dir, "model.zip")
-    if os.path.exists(path):
-        print(f"Note: {path} exists and is replaced at the end of this run. Fix: pass another --log-dir to keep it.")
-    tensorboard_log: str | None = args.log_dir
-    if not tensorboard_available():
-        print(TENSORBOARD_MISSING)
-        tensorboard_log = None
+    path, tensorboard_log = _prepare_log_dir(args.log_dir)
     try:
         expert = make_expert_callback(config, verbose=1)
     except ConfigError as exc:
@@ -181,15 +171,8 @@ def run(args: argparse.Namespace) -> int:
     model = make_model(config, tensorboard_log=tensorboard_log, verbose=1)
     callbacks: list[BaseCallback] = [expert] if expert is not None else []
     curve_path = os.path.join(args.log_dir, "eval.csv")
-    curve = None
-    if config.eval.freq > 0:
-        if os.path.exists(curve_path):
-            os.remove(curve_path)  # a new run: not the curve of an earlier one
-        curve = EvalCurveCallback(
-            make_eval_env(config), config.eval.freq, config.eval.episodes, csv_path=curve_path,
-            eval_seed=config.eval.seed, expert_callback=expert, deterministic=config.eval.deterministic,
-            verbose=1, print_table=False,
-        )  # fmt: skip
+    curve = _curve_callback(config, curve_path, expert)
+    if curve is not None:
         callbacks.append(curve)
     expert_text = f" with the {config.expert.planner} expert" if config.expert is not None else ""
     print(
@@ -209,6 +192,52 @@ def run(args: argparse.Namespace) -> int:
     curve_seconds = seconds - curve.train_time if curve is not None else 0.0
     seconds -= curve_seconds  # training throughput, without the evaluation curve's episodes
     model.save(path)
+    _report(config, model, expert, seconds)
+    print(f"Model saved to {path}")
+    if curve is not None:
+        print(f"Evaluation curve in {curve_path} ({len(curve.rows)} points, {curve_seconds:.0f} s of evaluation)")
+    return 0
+
+
+def _prepare_log_dir(log_dir: str) -> tuple[str, str | None]:
+    """Create the log folder, say when its model.zip is replaced and when TensorBoard is missing.
+
+    :return: the model's path and the TensorBoard folder (``None`` without TensorBoard).
+    """
+    from sb3_qmix.experiments.tensorboard import TENSORBOARD_MISSING, tensorboard_available
+
+    os.makedirs(log_dir, exist_ok=True)
+    path = os.path.join(log_dir, "model.zip")
+    if os.path.exists(path):
+        print(f"Note: {path} exists and is replaced at the end of this run. Fix: pass another --log-dir to keep it.")
+    tensorboard_log: str | None = log_dir
+    if not tensorboard_available():
+        print(TENSORBOARD_MISSING)
+        tensorboard_log = None
+    return path, tensorboard_log
+
+
+def _curve_callback(config: Any, curve_path: str, expert: Any) -> Any:
+    """Build the callback writing the evaluation curve to ``curve_path`` (``None`` where ``eval.freq`` is 0)."""
+    from sb3_qmix.experiments.build import make_eval_env
+    from sb3_qmix.experiments.evaluation import EvalCurveCallback
+
+    if not config.eval.freq > 0:
+        return None
+    if os.path.exists(curve_path):
+        os.remove(curve_path)  # a new run: not the curve of an earlier one
+    return EvalCurveCallback(
+        make_eval_env(config), config.eval.freq, config.eval.episodes, csv_path=curve_path,
+        eval_seed=config.eval.seed, expert_callback=expert, deterministic=config.eval.deterministic,
+        verbose=1, print_table=False,
+    )  # fmt: skip
+
+
+def _report(config: Any, model: Any, expert: Any, seconds: float) -> None:
+    """Evaluate the model beside the random and scripted policies; print them with the throughput and query rate."""
+    from sb3_qmix.experiments.build import make_eval_env
+    from sb3_qmix.experiments.evaluation import mean_return, scripted_reference
+    from sb3_qmix.planners import RandomPlanner
 
     # Evaluate on the env itself (PettingZoo, not the vectorized port), the same seeds for every policy.
     episodes = config.eval.final_episodes
@@ -227,7 +256,3 @@ def run(args: argparse.Namespace) -> int:
     print(f"Final evaluation, team return over {episodes} episodes:")
     for name, mean, std in rows:
         print(f"  {name:<36} {mean:8.1f} ± {std:.1f}")
-    print(f"Model saved to {path}")
-    if curve is not None:
-        print(f"Evaluation curve in {curve_path} ({len(curve.rows)} points, {curve_seconds:.0f} s of evaluation)")
-    return 0

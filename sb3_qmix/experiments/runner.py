@@ -442,7 +442,6 @@ def run_suite(
     :return: what happened to each run.
     :raises ImportError: for ``launcher="ray"`` without Ray, naming the install command.
     """
-    from sb3_qmix.experiments.build import check_expert_files
     from sb3_qmix.experiments.launchers import gpus_of, make_launcher
 
     if workers is not None and workers < 1:
@@ -450,39 +449,14 @@ def run_suite(
     start = time.perf_counter()
     runs_dir = Path(os.path.abspath(runs_dir))  # Ray tasks may run elsewhere: the same path on shared storage
     jobs = plan_jobs(suite, runs_dir, experiments, total_timesteps, threads, verbose)
-    outcome = SuiteOutcome()
-    todo: list[RunJob] = []
-    for job in jobs:
-        status = run_status(job.run_dir)
-        print(f"{job.experiment} seed {job.seed}: {status}", flush=True)
-        if status == "done":
-            result = json.loads((Path(job.run_dir) / RESULT_FILE).read_text())
-            outcome.runs.append(RunOutcome(job.experiment, job.seed, "skipped", result=result))
-        else:
-            todo.append(job)
-    for name in dict.fromkeys(job.experiment for job in todo):
-        try:
-            check_expert_files(suite.experiments[name])  # fail before training anything
-        except ConfigError as exc:
-            others = [n for n in suite.experiments if n != name]
-            raise ConfigError(f"{exc} Or leave {name!r} out: --experiments {' '.join(others)}") from None
+    outcome, todo = _skip_finished(jobs)
+    _check_expert_files(suite, todo)
     cache: dict[str, dict[str, Any]] = {}
     names = list(dict.fromkeys(job.experiment for job in jobs))
 
     def references() -> None:
         for name in names:
             ensure_references(suite.experiments[name], runs_dir / name, cache)
-
-    def report(result: RunOutcome) -> None:
-        outcome.runs.append(result)
-        if result.status == "done" and result.result is not None:
-            r = result.result
-            print(
-                f"{result.experiment} seed {result.seed}: done, final return {r['final_return']:.2f} ({r['wall_time']:.0f} s)",
-                flush=True,
-            )
-        else:
-            print(f"{result.experiment} seed {result.seed}: FAILED: {result.error}", flush=True)
 
     # One run left needs no worker process; a Ray cluster is worth it even for one.
     workers = workers if len(todo) > 1 else 1
@@ -493,8 +467,51 @@ def run_suite(
         for job, result in runner.map(train_run, todo, meanwhile=references, gpus=lambda job: gpus_of(job.config)):
             if isinstance(result, BaseException):  # the worker died and was not run again
                 result = RunOutcome(job.experiment, job.seed, "failed", error=f"{type(result).__name__}: {result}")
-            report(result)
+            _report(outcome, result)
     order = {(job.experiment, job.seed): i for i, job in enumerate(jobs)}
     outcome.runs.sort(key=lambda r: order[(r.experiment, r.seed)])
     outcome.wall_time = time.perf_counter() - start
     return outcome
+
+
+def _skip_finished(jobs: list[RunJob]) -> tuple[SuiteOutcome, list[RunJob]]:
+    """Print each run's status; return the outcome with the finished runs as skipped, and the runs left to do."""
+    outcome = SuiteOutcome()
+    todo: list[RunJob] = []
+    for job in jobs:
+        status = run_status(job.run_dir)
+        print(f"{job.experiment} seed {job.seed}: {status}", flush=True)
+        if status == "done":
+            result = json.loads((Path(job.run_dir) / RESULT_FILE).read_text())
+            outcome.runs.append(RunOutcome(job.experiment, job.seed, "skipped", result=result))
+        else:
+            todo.append(job)
+    return outcome, todo
+
+
+def _check_expert_files(suite: Suite, todo: list[RunJob]) -> None:
+    """Check the expert files of every experiment left to run, before training anything.
+
+    :raises ConfigError: for a missing file, naming the ``--experiments`` that leave its experiment out.
+    """
+    from sb3_qmix.experiments.build import check_expert_files
+
+    for name in dict.fromkeys(job.experiment for job in todo):
+        try:
+            check_expert_files(suite.experiments[name])  # fail before training anything
+        except ConfigError as exc:
+            others = [n for n in suite.experiments if n != name]
+            raise ConfigError(f"{exc} Or leave {name!r} out: --experiments {' '.join(others)}") from None
+
+
+def _report(outcome: SuiteOutcome, result: RunOutcome) -> None:
+    """Add a run's outcome and print it (its final return and time, or why it failed)."""
+    outcome.runs.append(result)
+    if result.status == "done" and result.result is not None:
+        r = result.result
+        print(
+            f"{result.experiment} seed {result.seed}: done, final return {r['final_return']:.2f} ({r['wall_time']:.0f} s)",
+            flush=True,
+        )
+    else:
+        print(f"{result.experiment} seed {result.seed}: FAILED: {result.error}", flush=True)

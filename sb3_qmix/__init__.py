@@ -21,8 +21,8 @@ _EXPORTS = {
 }
 
 if TYPE_CHECKING:
-    from sb3_qmix.expert import ExpertExplorationCallback
     from sb3_qmix.envs import ParallelEnvAdapter, make_ma_vec_env
+    from sb3_qmix.expert import ExpertExplorationCallback
     from sb3_qmix.qmix import QMIX, AttnPolicy, MlpPolicy, RnnPolicy
 
 

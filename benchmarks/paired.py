@@ -56,7 +56,9 @@ def paired(a: dict[int, dict], b: dict[int, dict]) -> tuple[float, float, int]:
     return float(diffs.mean()), float(half), len(diffs)
 
 
-def gain_share(a: dict[int, dict], b: dict[int, dict], base: dict[int, dict], seed: int = 0) -> tuple[float, float, float, int]:
+def gain_share(
+    a: dict[int, dict], b: dict[int, dict], base: dict[int, dict], seed: int = 0
+) -> tuple[float, float, float, int]:
     """``mean(a - base) / mean(b - base)`` over the seeds all three share, a 95% bootstrap interval over
     those seeds (10,000 resamples; resamples whose denominator is 0 are dropped), and the seed count."""
     seeds = sorted(set(a) & set(b) & set(base))

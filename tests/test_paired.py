@@ -31,14 +31,17 @@ def write_runs(root: Path, finals: dict[str, list[float]]) -> None:
 
 def test_gain_share_and_costs(tmp_path, capsys, monkeypatch):
     paired = paired_module()
-    write_runs(tmp_path, {"plain": [0.1, 0.2, 0.0], "gate20": [0.9, 0.6, 0.8], "gate05": [0.5, 0.6, 0.4], "rand05": [0.2, 0.3, 0.1]})
+    write_runs(
+        tmp_path, {"plain": [0.1, 0.2, 0.0], "gate20": [0.9, 0.6, 0.8], "gate05": [0.5, 0.6, 0.4], "rand05": [0.2, 0.3, 0.1]}
+    )
     data = paired.load(tmp_path)
     share, low, high, n = paired.gain_share(data["gate05"], data["gate20"], data["plain"])
     assert n == 3 and share == pytest.approx(0.6) and low <= 0.6 <= high
     mean, half, n = paired.paired(data["gate05"], data["rand05"])
     assert (mean, n) == (pytest.approx(0.3), 3) and half == pytest.approx(0.0, abs=1e-9)
     monkeypatch.setattr(
-        "sys.argv", ["paired.py", str(tmp_path), "--baseline", "plain", "--gain-share", "gate05:gate20", "--pairs", "gate05:rand05"]
+        "sys.argv",
+        ["paired.py", str(tmp_path), "--baseline", "plain", "--gain-share", "gate05:gate20", "--pairs", "gate05:rand05"],
     )
     paired.main()
     out = capsys.readouterr().out

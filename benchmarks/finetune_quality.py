@@ -63,6 +63,7 @@ def start_run(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
         "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
         "settings": vars(args),
         "load_before": load_avg(),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
     }
     print(f"# {command}\n# {summary['machine']}; load average {summary['load_before']}", flush=True)
     return out, summary
@@ -239,8 +240,31 @@ def with_conflict_share(records: list[dict[str, Any]], share: float, seed: int) 
     return out
 
 
+def facts_rule(costs: np.ndarray) -> np.ndarray:
+    """The allocation a rule reads off ``AllocationPrompt(facts=True)``'s conflict facts alone.
+
+    Agents without a conflict keep their nearest landmark; in each conflict the sharer with the
+    largest stated detour keeps it, and the others, in that order, take their nearest free
+    landmark. What the facts make a comparison of two numbers: how far a model could get by
+    reading them, not a bound on it.
+
+    :param costs: the stated distances, shape (n_agents, n_landmarks)
+    :return: landmark index of each agent
+    """
+    from sb3_qmix.planners.allocation import AllocationPrompt
+
+    facts = AllocationPrompt.conflict_facts(costs)
+    # the larger the detour an agent would pay, the earlier it chooses; no conflict: first
+    priority = [np.inf if f is None else f["extra"].get(i, 0) for i, f in enumerate(facts)]
+    out, free = np.empty(len(costs), dtype=np.int64), set(range(costs.shape[1]))
+    for i in np.argsort(-np.asarray(priority, dtype=np.float64), kind="stable"):
+        out[i] = min(free, key=lambda k: (costs[i, k], k)) if free else int(np.argmin(costs[i]))
+        free.discard(int(out[i]))
+    return out
+
+
 def allocation_references(seed: int) -> dict[str, Any]:
-    """Non-LLM allocators on the same states: random, nearest landmark in agent order, Hungarian on the prompt's numbers."""
+    """Non-LLM allocators on the same states: random, nearest landmark in agent order, the facts rule, Hungarian."""
     from scipy.optimize import linear_sum_assignment
 
     from sb3_qmix.planners.allocation import AllocationPrompt, decode_allocation
@@ -258,6 +282,7 @@ def allocation_references(seed: int) -> dict[str, Any]:
     return {
         "random allocation": lambda obs: np.stack([rng.permutation(obs.shape[1]) for _ in range(len(obs))]),
         "nearest free landmark, agents in order": lambda obs: decode_allocation(-costs(obs), "sequential"),
+        "rule on the conflict facts (facts prompt)": lambda obs: np.stack([facts_rule(c) for c in costs(obs)]),
         "Hungarian on the prompt's numbers (hundredths)": rounded_hungarian,
     }
 
@@ -267,14 +292,19 @@ def allocation_main(args: argparse.Namespace) -> None:
     from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
     from sb3_qmix.planners import AStarPlanner, LLMPlanner
 
+    from sb3_qmix.planners.allocation import AllocationPrompt
+
     out, summary = start_run(args)
     sweep = sorted(int(n) for n in args.sweep.split(","))
     env_kwargs = {"N": args.n_agents}
+    # one prompt for the records, the fine-tune and (through the adapter's record) the tuned planner
+    prompt = AllocationPrompt(facts=args.alloc_prompt == "facts")
+    summary["prompt_format"] = prompt.version
     train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep + [args.pool or 0]), path=out / "train.jsonl",
-                                        seed=args.seed, mode="allocate", explore=args.explore, env_kwargs=env_kwargs,
-                                        progress=False)  # fmt: skip
+                                        seed=args.seed, mode="allocate", prompt=prompt, explore=args.explore,
+                                        env_kwargs=env_kwargs, progress=False)  # fmt: skip
     heldout_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_heldout, path=out / "heldout.jsonl",
-                                          seed=args.heldout_seed, mode="allocate", explore=args.explore,
+                                          seed=args.heldout_seed, mode="allocate", prompt=prompt, explore=args.explore,
                                           env_kwargs=env_kwargs, progress=False)  # fmt: skip
     train, heldout = read_dataset(train_path), read_dataset(heldout_path)
     summary["conflict_share"] = {
@@ -313,8 +343,8 @@ def allocation_main(args: argparse.Namespace) -> None:
         save()
 
     drive("A*", AStarPlanner())
-    base = LLMPlanner(mode="allocate", seed=args.seed, progress=False)
     if not args.skip_base:
+        base = LLMPlanner(mode="allocate", prompt=prompt, seed=args.seed, progress=False)
         for decoding in ("sequential", "joint"):
             base.decoding = decoding
             name = f"base Gemma 3 270M, zero-shot ({decoding})"
@@ -339,13 +369,14 @@ def allocation_main(args: argparse.Namespace) -> None:
             continue
         load, start, cpu = load_avg(), time.perf_counter(), time.process_time()
         result = finetune_planner(
-            train[:n], None, adapter, mode="allocate", lora_r=args.lora_r,
+            train[:n], None, adapter, mode="allocate", prompt=prompt, lora_r=args.lora_r,
             lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
             learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
             lora_layers=args.lora_layers,
             training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
         )  # fmt: skip
         row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4), "load_before": load,
+               "load_after": load_avg(),
                "seconds": round(time.perf_counter() - start, 1), "cpu_seconds": round(time.process_time() - cpu, 1),
                "adapter": str(adapter)}  # fmt: skip
         tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
@@ -378,6 +409,13 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--sweep", default="250,500,1000,2000",
                         help="allocation mode: training sample counts, each fine-tuned from the base model")  # fmt: skip
     parser.add_argument(
+        "--alloc-prompt",
+        default="ranked",
+        choices=["ranked", "facts"],
+        help="allocate mode: ranked: the shipped AllocationPrompt (ap2); facts: AllocationPrompt(facts=True) (ap3), "
+        "which adds each conflict's sharers and detours",
+    )
+    parser.add_argument(
         "--conflict-share",
         type=float,
         default=None,
@@ -409,7 +447,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--max-steps", type=int, default=-1)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--lora-r", type=int, default=16)
-    parser.add_argument("--lora-layers", type=int, default=None, help="adapt only the last K decoder layers")
+    parser.add_argument("--lora-layers", type=int, default=None, help="adapt only the last K decoder layers (default: all 18)")
     parser.add_argument("--drive-decodings", default="sequential,joint",
                         help="allocation mode: decodings whose LLM + A* team return is measured per adapter")  # fmt: skip
     parser.add_argument("--lora-alpha", type=int, default=32)

@@ -16,7 +16,7 @@ of the state instead of the expert's moves::
 
     {"prompt": "...", "answer": "agent 1: 3\nagent 2: 1\nagent 3: 2", "allocation": [2, 0, 1],
      "obs": [[...], ...], "n_agents": 3, "n_landmarks": 3, "task": "simple_spread",
-     "mode": "allocate", "format": "ap1"}
+     "mode": "allocate", "format": "ap2", "prompt_config": {"scale": 100.0, "ranked": true, "facts": false}}
 """
 
 from __future__ import annotations
@@ -113,6 +113,7 @@ def make_allocation_record(prompt: AllocationPrompt, task: TaskAdapter, obs: np.
         "task": task.name,
         "mode": "allocate",
         "format": prompt.version,
+        "prompt_config": prompt.config(),  # so finetune_planner rebuilds the same prompt (e.g. facts=True)
     }
 
 

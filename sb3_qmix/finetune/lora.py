@@ -285,8 +285,11 @@ def finetune_planner(
     :param seed: seeds the split, LoRA initialisation and data order
     :param mode: ``"actions"`` or ``"allocate"``; the records' own mode when None (every record
         must have the planner's mode). Recorded with the adapter, which then loads only in it
-    :param prompt: the prompt format the records were written with (the mode's default prompt
-        when None); its version is recorded, and loading under another version is refused
+    :param prompt: the prompt format the records were written with; when None, the mode's
+        default prompt with the settings the records carry (``prompt_config``, written by
+        :func:`~sb3_qmix.finetune.collect_expert_dataset` in allocation mode, e.g.
+        ``facts=True``), so training sees the prompt the planner will ask. Its version is
+        recorded, and loading under another version is refused
     :param chat_template: conversation template, as for :class:`~sb3_qmix.planners.LLMPlanner`
     :param device: training device (CUDA when available when None)
     :param dtype: dtype of the base weights while training (float32 is the safe choice on CPU)
@@ -316,7 +319,7 @@ def finetune_planner(
     if loss_on not in ("actions", "vocab"):
         raise ValueError(f"loss_on must be 'actions' or 'vocab', got {loss_on!r}")
     mode = _records_mode(mode, [*train_records, *eval_records])
-    prompt = prompt if prompt is not None else default_prompt(mode)
+    prompt = prompt if prompt is not None else default_prompt(mode, _records_prompt_config(mode, train_records))
 
     torch.manual_seed(seed)
     planner = LLMPlanner(
@@ -402,6 +405,16 @@ def _split_records(
     n_eval = int(round(eval_fraction * len(records)))
     n_eval = min(max(n_eval, 1 if eval_fraction > 0 and len(records) > 1 else 0), len(records) - 1)
     return [records[i] for i in order[n_eval:]], [records[i] for i in order[:n_eval]]
+
+
+def _records_prompt_config(mode: str, records: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """:return: the prompt settings the records were written with (allocation records carry them), or None."""
+    configs = [r.get("prompt_config") for r in records if r.get("prompt_config") is not None and record_mode(r) == mode]
+    if not configs:
+        return None
+    if any(c != configs[0] for c in configs):
+        raise ValueError("the dataset mixes records of different prompt settings; collect it again with one prompt")
+    return dict(configs[0])
 
 
 def _records_mode(mode: str | None, records: list[dict[str, Any]]) -> str:

@@ -128,6 +128,19 @@ class AllocationPrompt:
     coincide: that is the allocation the model is asked for. ``ranked=False`` writes the plain
     distance matrix instead (``1: 53 120 88``, landmarks in index order; format ``ap1``).
 
+    ``facts=True`` (format ``ap3``) adds, to the row of every agent whose nearest landmark is
+    also another agent's nearest, the facts that decide that conflict: who shares it, and for
+    the landmark that is no agent's nearest (the one nearest this agent, when several) how much
+    farther it is, for this agent and for each sharer, than each one's own nearest::
+
+        1: 1=53 3=88 2=120; shares 1 with agent 2; to 3: agent 1 +35, agent 2 +20
+        2: 1=40 3=60 2=90; shares 1 with agent 1; to 3: agent 2 +20, agent 1 +35
+        3: 2=18 1=60 3=72
+
+    These are differences of the row's own numbers, never the allocation: which agent yields
+    is left to the model (the one for whom the detour is cheaper, unless a third agent is
+    better moved, which the distances decide). Rows without a conflict read as in ``ap2``.
+
     Answer: ``agent 1: 1`` ... (:meth:`format_answer`); a local model is scored for each
     agent right after the cue ``agent i: `` (:meth:`cue`), over the landmark labels
     (:meth:`labels`); a server's text is parsed with :meth:`parse_answer`.
@@ -136,22 +149,27 @@ class AllocationPrompt:
         each number to at most three digits in simple_spread
     :param ranked: each row lists the agent's landmarks nearest first (format ``ap2``, the
         default); False: the distances in landmark order (format ``ap1``)
+    :param facts: add the conflict facts above to the ranked rows (format ``ap3``); the
+        default False keeps the shipped ``ap2`` prompt. Requires ``ranked=True``
     """
 
     #: the planner mode this prompt serves
     mode = "allocate"
 
-    def __init__(self, scale: float = 100.0, ranked: bool = True) -> None:
+    def __init__(self, scale: float = 100.0, ranked: bool = True, facts: bool = False) -> None:
         if scale <= 0:
             raise ValueError(f"scale must be positive, got {scale}")
+        if facts and not ranked:
+            raise ValueError("facts=True extends the ranked rows; use ranked=True with it")
         self.scale = float(scale)
         self.ranked = bool(ranked)
+        self.facts = bool(facts)
         #: changes whenever the text format changes, so adapters and datasets can be checked against it
-        self.version = "ap2" if self.ranked else "ap1"
+        self.version = "ap3" if self.facts else ("ap2" if self.ranked else "ap1")
 
     def config(self) -> dict[str, float | bool]:
         """:return: the constructor arguments, as recorded with an adapter"""
-        return {"scale": self.scale, "ranked": self.ranked}
+        return {"scale": self.scale, "ranked": self.ranked, "facts": self.facts}
 
     # -- prompt -----------------------------------------------------------------------------
 
@@ -170,9 +188,15 @@ class AllocationPrompt:
             if self.ranked
             else f"Row i lists agent i's distance to landmarks 1-{n_landmarks}"
         )
+        facts = (
+            " When an agent's nearest landmark is also nearest for other agents, its row names them and, for the "
+            "landmark that is no agent's nearest, how much farther it is than each one's own nearest."
+            if self.facts
+            else ""
+        )
         return (
             f"Give each of the {n_agents} agents {own} (1-{n_landmarks}) so that the summed distance is smallest. "
-            f"{rows} in {unit}. Answer one line per agent, 'agent i: landmark'.\n"
+            f"{rows} in {unit}.{facts} Answer one line per agent, 'agent i: landmark'.\n"
         )
 
     def costs(self, view: WorldView, env: int) -> np.ndarray:
@@ -185,18 +209,54 @@ class AllocationPrompt:
         dist = np.linalg.norm(view.agent_pos[env][:, None] - view.landmark_pos[env][None], axis=-1)
         return np.rint(dist * self.scale).astype(np.int64)
 
+    @staticmethod
+    def conflict_facts(costs: np.ndarray) -> list[dict[str, Any] | None]:
+        """The facts ``facts=True`` states about each agent's conflict, from the stated distances.
+
+        :param costs: the distances the prompt states, shape (n_agents, n_landmarks)
+            (:meth:`costs`)
+        :return: per agent, None when no other agent has its nearest landmark; else a dict
+            with ``nearest`` (landmark index), ``shared_with`` (the other agents with that
+            nearest landmark, in index order), ``detour_to`` (the landmark no agent has nearest
+            that is nearest this agent; None when every landmark is someone's nearest) and
+            ``extra`` (agent index -> how much farther ``detour_to`` is than that agent's own
+            nearest, for this agent and each sharer; empty without ``detour_to``)
+        """
+        costs = np.asarray(costs)
+        nearest = np.argmin(costs, axis=1)  # first minimum: ties go to the lower landmark, as the rows are ordered
+        unclaimed = [k for k in range(costs.shape[1]) if k not in set(nearest.tolist())]
+        facts: list[dict[str, Any] | None] = []
+        for i, k in enumerate(nearest.tolist()):
+            shared = [j for j in range(len(costs)) if j != i and nearest[j] == k]
+            if not shared:
+                facts.append(None)
+                continue
+            detour = min(unclaimed, key=lambda u: (costs[i, u], u)) if unclaimed else None
+            extra = {} if detour is None else {j: int(costs[j, detour] - costs[j, k]) for j in [i, *shared]}
+            facts.append({"nearest": int(k), "shared_with": shared, "detour_to": detour, "extra": extra})
+        return facts
+
     def describe(self, view: WorldView, env: int) -> str:
-        """The per-step part: one row of distances per agent.
+        """The per-step part: one row of distances per agent (with ``facts``, the conflict facts).
 
         :param view: the world view of a batch
         :param env: which environment
         :return: the text, without a trailing newline
         """
+        costs = self.costs(view, env)
+        facts = self.conflict_facts(costs) if self.facts else [None] * len(costs)
         lines = []
-        for i, row in enumerate(self.costs(view, env)):
+        for i, (row, fact) in enumerate(zip(costs, facts, strict=True)):
             order = np.argsort(row, kind="stable")  # stable: equal distances keep landmark order
             cells = [f"{k + 1}={row[k]}" for k in order] if self.ranked else [str(c) for c in row]
-            lines.append(f"{i + 1}: " + " ".join(cells))
+            line = f"{i + 1}: " + " ".join(cells)
+            if fact is not None:
+                others = " ".join(str(j + 1) for j in fact["shared_with"])
+                line += f"; shares {fact['nearest'] + 1} with agent{'s' if len(fact['shared_with']) > 1 else ''} {others}"
+                if fact["detour_to"] is not None:
+                    extras = ", ".join(f"agent {j + 1} +{e}" for j, e in fact["extra"].items())
+                    line += f"; to {fact['detour_to'] + 1}: {extras}"
+            lines.append(line)
         return "\n".join(lines)
 
     def render(self, view: WorldView, env: int, n_actions: int | None = None) -> Prompt:

@@ -132,6 +132,9 @@ def add_collect(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPars
                         help="actions: the expert's moves; allocate: the optimal landmark allocation")  # fmt: skip
     parser.add_argument("--scale", type=float, default=None,
                         help="prompt numbers are round(value * scale) (default: the prompt's, 100)")  # fmt: skip
+    parser.add_argument("--facts", action="store_true",
+                        help="allocate mode: AllocationPrompt(facts=True), which adds each conflict's sharers and "
+                        "detours (format ap3); `finetune` then trains on that prompt")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of the envs and the exploration")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     parser.set_defaults(func=run_collect)
@@ -150,7 +153,10 @@ def run_collect(args: argparse.Namespace) -> int:
 
     planner = AStarPlanner() if args.planner == "astar" else HungarianPlanner()
     env_kwargs = {"N": args.n_agents} if args.env.startswith("simple_spread") else None
-    prompt = default_prompt(args.mode, {"scale": args.scale} if args.scale is not None else None)
+    if args.facts and args.mode != "allocate":
+        raise SystemExit("--facts is a prompt of --mode allocate")
+    settings = {"scale": args.scale} if args.scale is not None else {}
+    prompt = default_prompt(args.mode, {**settings, "facts": True} if args.facts else settings)
     path = collect_expert_dataset(
         args.env, planner, n_samples=args.n_samples, path=args.output, seed=args.seed, mode=args.mode,
         prompt=prompt, explore=args.explore, n_envs=args.n_envs,
@@ -217,8 +223,11 @@ def run_finetune(args: argparse.Namespace) -> int:
         import torch
 
         torch.set_num_threads(args.threads)
-    mode = args.mode or str(read_dataset(args.dataset)[0].get("mode", "actions"))
-    prompt = default_prompt(mode, {"scale": args.scale} if args.scale is not None else None)
+    first = read_dataset(args.dataset)[0]
+    mode = args.mode or str(first.get("mode", "actions"))
+    # without --scale the records' own prompt settings decide (finetune_planner reads them); with it, they are kept
+    settings = dict(first.get("prompt_config") or {}) if first.get("mode", "actions") == mode else {}
+    prompt = default_prompt(mode, {**settings, "scale": args.scale}) if args.scale is not None else None
     result = finetune_planner(
         args.dataset, args.base_model, args.output_dir, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
         lora_dropout=args.lora_dropout, target_modules=args.target_modules, lora_layers=args.lora_layers, epochs=args.epochs,

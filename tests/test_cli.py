@@ -217,7 +217,8 @@ def test_gif_caption_sits_above_the_arena_and_names_no_uncertainty_without_an_en
     np.testing.assert_array_equal(np.asarray(image)[band:], arena[..., :3])
 
 
-def test_collect_then_finetune_in_allocation_mode(tmp_path):
+@pytest.mark.parametrize("facts", [False, True])
+def test_collect_then_finetune_in_allocation_mode(tmp_path, facts):
     pytest.importorskip("peft")
     import json
 
@@ -227,11 +228,14 @@ def test_collect_then_finetune_in_allocation_mode(tmp_path):
     model.save_pretrained(tmp_path / "tiny")
     tokenizer.save_pretrained(tmp_path / "tiny")
     data = tmp_path / "alloc.jsonl"
-    assert main(["collect", "-o", str(data), "--mode", "allocate", "--n-samples", "8", "--no-progress"]) == 0
+    flags = ["--facts"] if facts else []
+    assert main(["collect", "-o", str(data), "--mode", "allocate", "--n-samples", "8", "--no-progress", *flags]) == 0
     assert json.loads(data.read_text().splitlines()[0])["mode"] == "allocate"
     out = tmp_path / "lora"
     code = main([
         "finetune", str(data), "-o", str(out), "--base-model", str(tmp_path / "tiny"), "--max-steps", "1",
         "--batch-size", "4", "--eval-fraction", "0", "--no-progress", "--threads", "1",
     ])  # fmt: skip
-    assert code == 0 and json.loads((out / PLANNER_CONFIG_FILE).read_text())["mode"] == "allocate"
+    record = json.loads((out / PLANNER_CONFIG_FILE).read_text())
+    assert code == 0 and record["mode"] == "allocate"
+    assert record["prompt_format"] == ("ap3" if facts else "ap2")  # the prompt the records were collected with

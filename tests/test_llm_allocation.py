@@ -177,6 +177,34 @@ def allocation_adapter(tiny: tuple, tmp_path_factory: pytest.TempPathFactory) ->
     return root / "lora"
 
 
+def test_facts_prompt_trains_and_plans_with_the_prompt_of_its_records(tiny: tuple, tmp_path: Path) -> None:
+    """Records of AllocationPrompt(facts=True) fine-tune, with prompt=None, an ap3 adapter that plans with that prompt."""
+    pytest.importorskip("peft")
+    from sb3_qmix.finetune import collect_expert_dataset, finetune_planner
+
+    model, tokenizer = tiny
+    data = collect_expert_dataset("simple_spread_v3", n_samples=12, path=tmp_path / "d.jsonl", mode="allocate",
+                                  prompt=AllocationPrompt(facts=True), env_kwargs={"N": 3}, progress=False)  # fmt: skip
+    finetune_planner(data, copy.deepcopy(model), tmp_path / "lora", tokenizer=tokenizer, max_steps=1, batch_size=4,
+                     eval_fraction=0.0, chat_template="plain", progress=False)  # fmt: skip
+    record = json.loads((tmp_path / "lora" / PLANNER_CONFIG_FILE).read_text())
+    assert record["prompt_format"] == "ap3" and record["prompt"]["facts"] is True
+    planner = LLMPlanner(copy.deepcopy(model), tokenizer, adapter=tmp_path / "lora", dtype="float32")
+    assert planner.prompt.facts and planner.prompt.version == "ap3"
+    planner.predict(rollout_obs(3, n_envs=1))
+    with pytest.raises(ValueError, match="prompt format 'ap3'"):
+        LLMPlanner(copy.deepcopy(model), tokenizer, adapter=tmp_path / "lora", prompt=AllocationPrompt())
+
+
+def test_facts_prompt_is_another_cache_key(tiny: tuple, tmp_path: Path) -> None:
+    model, tokenizer = tiny
+    path, obs = tmp_path / "answers.jsonl", rollout_obs(3, n_envs=2)
+    LLMPlanner(model, tokenizer, mode="allocate", dtype="float32", cache=path).predict(obs)
+    facts = LLMPlanner(model, tokenizer, prompt=AllocationPrompt(facts=True), dtype="float32", cache=path)
+    facts.predict(obs)
+    assert facts.cache_hits == 0 and facts.cache_misses == 2
+
+
 def test_allocation_dataset_holds_the_optimal_allocation(tmp_path: Path) -> None:
     from sb3_qmix.finetune import collect_expert_dataset, read_dataset
     from sb3_qmix.planners.greedy import hungarian_assignment

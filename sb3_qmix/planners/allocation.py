@@ -140,6 +140,11 @@ class AllocationPrompt:
     These are differences of the row's own numbers, never the allocation: which agent yields
     is left to the model (the one for whom the detour is cheaper, unless a third agent is
     better moved, which the distances decide). Rows without a conflict read as in ``ap2``.
+    Measured (``benchmarks/finetune_quality.py --mode allocate --alloc-prompt facts``, docs
+    "The LLM allocates, A* moves"): a rule on these facts alone gets 97.8 % of the agents
+    right, but Gemma 3 270M fine-tuned on 1,000 states does not learn it (85.6 % per agent as
+    collected, 92.6 % with 75 % conflict states: no better than the shipped prompt's 87.8 and
+    90.9 %), so ``ap2`` stays the default.
 
     Answer: ``agent 1: 1`` ... (:meth:`format_answer`); a local model is scored for each
     agent right after the cue ``agent i: `` (:meth:`cue`), over the landmark labels

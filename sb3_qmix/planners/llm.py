@@ -242,7 +242,10 @@ class LLMPlanner(BasePlanner):
     :param adapter: folder of a LoRA adapter to apply (a ready model is modified in place)
     :param task: task adapter, its name, or an env to look it up from
     :param prompt: the prompt and answer format; the mode's default prompt (with the adapter's
-        recorded settings) when None. An adapter trained on another prompt version is refused
+        recorded settings, so an adapter trained on ``AllocationPrompt(facts=True)`` gets that
+        prompt back) when None; e.g. ``AllocationPrompt(facts=True)`` states the facts that
+        decide conflicts (:class:`~sb3_qmix.planners.allocation.AllocationPrompt`). An adapter
+        trained on another prompt version is refused
     :param chat_template: None to use the adapter's recorded template, else the tokenizer's
         chat template (or, without one, a template recognised from the model name: Vicuna's,
         Gemma's, plain); a name in :data:`~sb3_qmix.planners.prompts.CONVERSATION_TEMPLATES`,

@@ -142,9 +142,10 @@ class AllocationPrompt:
     better moved, which the distances decide). Rows without a conflict read as in ``ap2``.
     Measured (``benchmarks/finetune_quality.py --mode allocate --alloc-prompt facts``, docs
     "The LLM allocates, A* moves"): a rule on these facts alone gets 97.8 % of the agents
-    right, but Gemma 3 270M fine-tuned on 1,000 states does not learn it (85.6 % per agent as
-    collected, 92.6 % with 75 % conflict states: no better than the shipped prompt's 87.8 and
-    90.9 %), so ``ap2`` stays the default.
+    right. Gemma 3 270M fine-tuned on 1,000 states for 2 epochs does not learn it (85.6 % per
+    agent as collected, 92.6 % with 75 % conflict states), for 4 epochs on 75 % conflict states
+    it does (97.1 % per agent, 85-86 % on conflict states; one run, the shipped prompt not yet
+    measured under that recipe), so ``ap2`` stays the default until that comparison.
 
     Answer: ``agent 1: 1`` ... (:meth:`format_answer`); a local model is scored for each
     agent right after the cue ``agent i: `` (:meth:`cue`), over the landmark labels

@@ -92,8 +92,9 @@ class ExpertExplorationCallback(BaseCallback):
         the greedy joint action; needs ``QMIX(ensemble_size>=2)``) or ``"action_gap"`` (``1 / gap``
         of the learner's nearest tie between an agent's two best actions, in env reward units; no
         ensemble needed). On LBF the action gap finds the states where the expert pays (ROC-AUC
-        0.80-0.84 against 0.53-0.56 for the ensembles, one seed: :doc:`/guide/expert`); the
-        default stays the ensemble until a full run measures the gain. ``"random"``: a control, the
+        0.80-0.84 against 0.53-0.56 for the ensembles, one seed: :doc:`/guide/expert`), but in a
+        full 5-seed run at 5% of the steps it did worse than a random choice, so the default stays
+        the ensemble (docs/results.md, "Query efficiency on LBF"). ``"random"``: a control, the
         same gate and budget handed to steps drawn uniformly at random (a fresh uniform score per
         env step, so the adaptive threshold picks ``target_query_rate`` of the free steps blindly).
     :param target_query_rate: fraction of free env steps the adaptive threshold aims to hand to the expert.

@@ -164,8 +164,10 @@ class BatchedVecEnv(VecEnv):
         return actions
 
     def _team_reward(self, agent_rewards: np.ndarray) -> np.ndarray:
-        """:return: ``(n_envs,)`` float32, the sum of ``agent_rewards`` (``(n_envs, n_agents)``) over the
-        agents, or their mean with ``reward_aggregation="mean"``
+        """The team reward: the sum of ``agent_rewards`` ``(n_envs, n_agents)`` over the agents, or their
+        mean with ``reward_aggregation="mean"``.
+
+        :return: ``(n_envs,)`` float32
         """
         team = agent_rewards.sum(axis=1)
         if self.reward_aggregation == "mean":

@@ -234,7 +234,7 @@ class ExpertExplorationCallback(BaseCallback):
         self._plan_left: np.ndarray | None = None  # (n_envs,) gated expert steps still promised after this one
         self._rng = np.random.default_rng(seed)
         # The random gate's own stream, so that the other draws (advice, schedules) are the same as in a gated arm.
-        self._gate_rng = np.random.default_rng([0 if seed is None else seed, 1])
+        self._gate_rng = np.random.default_rng(None if seed is None else [seed, 1])
 
     # ------------------------------------------------------------------ read-only views of the parts
     @property

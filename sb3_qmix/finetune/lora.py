@@ -231,6 +231,25 @@ def _accuracy(planner: LLMPlanner, records: list[dict[str, Any]], batch_size: in
     return hits / max(total, 1)
 
 
+#: the Trainer settings every fine-tune shares: no checkpoints or evaluation loop (the adapter is saved
+#: once at the end), the records' own columns kept for the collator, the loss only
+_FIXED_TRAINING_ARGS: dict[str, Any] = dict(
+    save_strategy="no", eval_strategy="no", report_to="none", remove_unused_columns=False, label_names=["labels"],
+    prediction_loss_only=True, dataloader_num_workers=0,
+)
+
+
+def _answer_trainer_class(transformers: Any, loss_on: str) -> type:
+    """A ``transformers.Trainer`` whose loss is :func:`_answer_loss` over the answer tokens (``loss_on``)."""
+
+    class AnswerTrainer(transformers.Trainer):  # type: ignore[name-defined,misc]
+        def compute_loss(self, model: Any, inputs: dict[str, Any], return_outputs: bool = False, **kwargs: Any) -> Any:
+            loss = _answer_loss(model, inputs, loss_on)
+            return (loss, {"loss": loss}) if return_outputs else loss
+
+    return AnswerTrainer
+
+
 def finetune_planner(
     dataset: str | os.PathLike | list[dict[str, Any]],
     base_model: Any = None,
@@ -332,36 +351,16 @@ def finetune_planner(
     lora = _lora_config(peft, planner.model, lora_r, lora_alpha, lora_dropout, target_modules, lora_layers)
     model = peft.get_peft_model(planner.model, lora)  # injects LoRA layers into planner.model in place
 
-    class AnswerTrainer(transformers.Trainer):  # type: ignore[name-defined]
-        def compute_loss(self, model: Any, inputs: dict[str, Any], return_outputs: bool = False, **kwargs: Any) -> Any:
-            loss = _answer_loss(model, inputs, loss_on)
-            return (loss, {"loss": loss}) if return_outputs else loss
-
     output_dir = Path(output_dir)
     scratch = tempfile.TemporaryDirectory(prefix="sb3_qmix_trainer")  # no checkpoints are kept: only the adapter
     options: dict[str, Any] = dict(
-        output_dir=scratch.name,
-        per_device_train_batch_size=batch_size,
-        per_device_eval_batch_size=batch_size,
-        num_train_epochs=epochs,
-        max_steps=max_steps,
-        learning_rate=learning_rate,
-        logging_steps=logging_steps,
-        save_strategy="no",
-        eval_strategy="no",
-        report_to="none",
-        remove_unused_columns=False,
-        label_names=["labels"],
-        prediction_loss_only=True,
-        disable_tqdm=not progress,
-        use_cpu=planner.device.type == "cpu",
-        seed=seed,
-        dataloader_num_workers=0,
-        bf16=bf16,
-    )
+        output_dir=scratch.name, per_device_train_batch_size=batch_size, per_device_eval_batch_size=batch_size,
+        num_train_epochs=epochs, max_steps=max_steps, learning_rate=learning_rate, logging_steps=logging_steps,
+        disable_tqdm=not progress, use_cpu=planner.device.type == "cpu", seed=seed, bf16=bf16, **_FIXED_TRAINING_ARGS,
+    )  # fmt: skip
     options.update(training_args or {})
     args = transformers.TrainingArguments(**options)
-    trainer = AnswerTrainer(
+    trainer = _answer_trainer_class(transformers, loss_on)(
         model=model, args=args, train_dataset=train_set, eval_dataset=eval_set if len(eval_set) else None,
         data_collator=_Collator(planner.pad_id, planner.dtype, share_prefix=share_prefix), callbacks=callbacks,
     )  # fmt: skip

@@ -291,7 +291,6 @@ def allocation_main(args: argparse.Namespace) -> None:
     """Allocation mode: agreement with the optimal allocation against training samples, fine-tune time, team return."""
     from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
     from sb3_qmix.planners import AStarPlanner, LLMPlanner
-
     from sb3_qmix.planners.allocation import AllocationPrompt
 
     out, summary = start_run(args)

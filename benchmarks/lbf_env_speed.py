@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-from benchmarks.rware_env_speed import cpu_info, load_average, mean_ci  # noqa: E402
+from benchmarks.rware_env_speed import cpu_info, first_episode_returns, load_average, mean_ci  # noqa: E402
 from sb3_qmix.envs import make_ma_vec_env  # noqa: E402
 
 _ACTION_BLOCK = 512  # pre-drawn action steps, cycled
@@ -89,18 +89,7 @@ def episode_returns(label: str, vectorized: bool, policy: str, episodes: int, se
 
     gym_id, kwargs = ENVS[label]
     env = make_ma_vec_env(gym_id, n_envs=episodes, seed=seed, env_kwargs=kwargs or None, vectorized=vectorized)
-    obs: Any = env.reset()
-    n_agents = env.action_space.shape[0]
-    rng = np.random.default_rng(seed)
-    planner = LbfPlanner() if policy == "expert" else None
-    totals, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
-    while not done.all():
-        actions = planner.predict(obs)[0] if planner is not None else rng.integers(0, 6, (episodes, n_agents))
-        obs, rewards, dones, _ = env.step(actions)
-        totals += np.where(done, 0.0, rewards)
-        done |= dones
-    env.close()
-    return totals
+    return first_episode_returns(env, LbfPlanner() if policy == "expert" else None, n_actions=6, seed=seed)
 
 
 def main(argv: list[str] | None = None) -> None:

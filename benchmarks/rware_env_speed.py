@@ -114,13 +114,20 @@ def episode_returns(gym_id: str, vectorized: bool, policy: str, episodes: int, s
     from sb3_qmix.planners import RwarePlanner
 
     env = make_ma_vec_env(f"rware:{gym_id}", n_envs=episodes, seed=seed, vectorized=vectorized)
+    return first_episode_returns(env, RwarePlanner() if policy == "expert" else None, n_actions=5, seed=seed)
+
+
+def first_episode_returns(env: Any, planner: Any, n_actions: int, seed: int) -> np.ndarray:
+    """Team return of each env's first episode, driven by ``planner`` (None: uniform random actions); closes ``env``.
+
+    :return: ``(env.num_envs,)`` returns.
+    """
     obs: Any = env.reset()
-    n_agents = env.action_space.shape[0]
+    shape = (env.num_envs, env.action_space.shape[0])
     rng = np.random.default_rng(seed)
-    planner = RwarePlanner() if policy == "expert" else None
-    totals, done = np.zeros(episodes), np.zeros(episodes, dtype=bool)
+    totals, done = np.zeros(env.num_envs), np.zeros(env.num_envs, dtype=bool)
     while not done.all():
-        actions = planner.predict(obs)[0] if planner is not None else rng.integers(0, 5, (episodes, n_agents))
+        actions = planner.predict(obs)[0] if planner is not None else rng.integers(0, n_actions, shape)
         obs, rewards, dones, _ = env.step(actions)
         totals += np.where(done, 0.0, rewards)
         done |= dones

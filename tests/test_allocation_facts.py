@@ -46,7 +46,10 @@ def test_rows_without_conflict_and_the_default_prompt_are_unchanged() -> None:
     view = world([[0.1, 0.0], [0.9, 0.1], [0.0, 0.8]])  # every agent has its own nearest landmark
     assert AllocationPrompt(facts=True).describe(view, 0) == AllocationPrompt().describe(view, 0)
     conflict = world(STATE_A)
-    assert AllocationPrompt(facts=True).describe(conflict, 0).splitlines()[2] == AllocationPrompt().describe(conflict, 0).splitlines()[2]
+    assert (
+        AllocationPrompt(facts=True).describe(conflict, 0).splitlines()[2]
+        == AllocationPrompt().describe(conflict, 0).splitlines()[2]
+    )
     shipped = AllocationPrompt()
     assert shipped.version == "ap2" and not shipped.facts and "shares" not in shipped.describe(conflict, 0)
     assert "nearest for other agents" not in shipped.instructions(3, 3)

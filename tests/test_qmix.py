@@ -11,7 +11,7 @@ from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.utils import LinearSchedule
 from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecMonitor
-from toy_envs import HeteroEnv
+from toy_envs import EarlyEndEnv, HeteroEnv
 
 from sb3_qmix import QMIX
 from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, VecSimpleSpread, make_ma_vec_env
@@ -190,12 +190,28 @@ def test_multi_env_training(vec_env_cls):
         assert model.num_timesteps == 400
         assert model.replay_buffer.n_complete() == 40  # 10-step episodes
         assert model.replay_buffer.lengths[model.replay_buffer.complete].tolist() == [10] * 40
-        # Episodic train_freq becomes vector steps with the same update-to-data ratio.
-        assert model.train_freq.frequency == 10 and model.gradient_steps == 4
+        # Episodic train_freq becomes vector steps; one update per stored episode, as with one env.
+        assert model.train_freq.frequency == 10 and model.gradient_steps == 1
+        assert model._n_updates == 36, "4 episodes a 10-step rollout, from the second (learning_starts=50)"
         mean_return, _ = evaluate_policy(model, env, n_eval_episodes=4)
         assert np.isfinite(mean_return)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("train_freq, per_update", [((1, "episode"), 1), ((2, "episode"), 2)])
+def test_updates_follow_stored_episodes_whatever_n_envs_where_episodes_end_early(train_freq, per_update):
+    # Episodes of 3, 5 and 10 steps under a 12-step limit: one env trains once per (n) episodes,
+    # and so must several, though SB3 steps them in rounds of the episode limit.
+    for n_envs in (1, 4):
+        env = make_ma_vec_env(lambda: EarlyEndEnv(), n_envs=n_envs, seed=0)
+        model = QMIX("MlpPolicy", env, train_freq=train_freq, learning_starts=0, seed=0,
+                     batch_size=4, buffer_size=2_000, policy_kwargs=TINY)  # fmt: skip
+        assert model.max_episode_length == 12
+        model.learn(480)
+        stored = model.replay_buffer.n_sequences_stored
+        assert stored == model.replay_buffer.n_complete() >= 70, "480 steps of 6-step episodes"
+        assert model._n_updates == stored // per_update, f"n_envs={n_envs}: one update per {per_update} episode(s)"
 
 
 def test_heterogeneous_env_trains_with_masks():

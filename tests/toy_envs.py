@@ -67,3 +67,23 @@ class ContinuousEnv(HeteroEnv):
 def hetero_env() -> HeteroEnv:
     """Factory addressed as ``tests.toy_envs:hetero_env`` / ``toy_envs:hetero_env``."""
     return HeteroEnv()
+
+
+class EarlyEndEnv(HeteroEnv):
+    """Like :class:`HeteroEnv` (same agents and spaces) but both agents terminate together, early.
+
+    Episode ``k`` lasts ``lengths[k % len(lengths)]`` steps, all below ``max_cycles`` (the episode
+    limit QMIX reads), as LBF's episodes end once the food is eaten.
+    """
+
+    def __init__(self, lengths: tuple[int, ...] = (3, 5, 10), max_cycles: int = 12) -> None:
+        super().__init__()
+        self.lengths, self.max_cycles = lengths, max_cycles
+
+    def step(self, actions: dict[str, int]) -> tuple[dict, dict, dict, dict, dict]:
+        self.t += 1
+        agents = list(self.agents)
+        end = self.t >= self.lengths[(self.n_resets - 1) % len(self.lengths)]
+        self.agents = [] if end else agents
+        return (self._obs(), {agent: 1.0 for agent in agents}, {agent: end for agent in agents},
+                {agent: False for agent in agents}, {agent: {} for agent in agents})  # fmt: skip

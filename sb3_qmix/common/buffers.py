@@ -134,6 +134,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self._slot = np.full(n_envs, -1, dtype=np.int64)  # slot each env writes into (-1: none yet)
         self._step = np.zeros(n_envs, dtype=np.int64)
         self._n_transitions = 0
+        #: slots (episodes or windows) finished since the buffer was built: never decreases, so a learner
+        #: can count the sequences stored between two of its rollouts (QMIX's updates follow it)
+        self.n_sequences_stored = 0
         # Set by the expert hook before `add`: which envs' actions came from an expert, and the expert's
         # advice (its joint action, -1 where none) for envs the agents acted in.
         self.pending_expert: np.ndarray | None = None
@@ -154,6 +157,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             self.expert_steps = self.expert.sum(axis=1).astype(np.int64)
             self.burn = np.zeros(self.n_episodes, dtype=np.int64)
             self.burn_in, self.demo_threshold = 0, 0.5
+        self.__dict__.setdefault("n_sequences_stored", int(self.complete.sum()))
 
     def set_demo_threshold(self, value: float) -> None:
         """Set the share of expert steps that makes a slot a demonstration (see the class docstring).
@@ -264,6 +268,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             slot = int(slots[env])
             self.complete[slot] = True
             self._n_transitions += int(t[env] + 1 - self.burn[slot])
+            self.n_sequences_stored += 1
             if done[env]:
                 self._slot[env] = -1
             else:
@@ -300,6 +305,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             slot = self._slot[env]
             self.complete[slot] = True
             self._n_transitions += int(self.lengths[slot] - self.burn[slot])
+            self.n_sequences_stored += 1
         self._slot[:] = -1
         self._step[:] = 0
         self.discard_pending()  # a step chosen before the reset is never stored

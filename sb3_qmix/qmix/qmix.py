@@ -77,11 +77,12 @@ class QMIX(OffPolicyAlgorithm):
     :param batch_size: episodes per minibatch (EPyMARL: 32).
     :param tau: target update coefficient applied every ``target_update_interval`` steps (1: hard copy).
     :param gamma: discount factor.
-    :param train_freq: train every ``train_freq`` steps, or ``(n, "episode")``: every ``n`` stored
-        sequences (an episode, or a window of a longer one). With several envs, or episodes cut
-        into windows, an episode unit means ``n * sequence_length`` vector steps and
-        ``gradient_steps * n_envs`` updates, which keeps the update-to-data ratio of one env: the
-        number of updates follows env steps (one per ``sequence_length`` env steps by default).
+    :param train_freq: train every ``train_freq`` steps, or ``(n, "episode")``: ``gradient_steps``
+        updates per ``n`` stored sequences (an episode, or a window of a longer one). With several
+        envs, or episodes cut into windows, the envs are stepped ``n * sequence_length`` vector
+        steps between two trainings, which then make ``gradient_steps`` updates per ``n``
+        sequences stored meanwhile: the update-to-data ratio of one env, also where episodes end
+        early (one update per episode by default, as with one env).
     :param gradient_steps: gradient steps after each rollout (-1: as many as env steps collected).
     :param target_update_interval: env steps between target updates.
     :param exploration_fraction: fraction of training over which epsilon decays.
@@ -456,9 +457,31 @@ class QMIX(OffPolicyAlgorithm):
         assert isinstance(self.train_freq, TrainFreq)
         windows = self.sequence_length < (self.max_episode_length or 0)
         if (self.n_envs > 1 or windows) and self.train_freq.unit == TrainFrequencyUnit.EPISODE:
-            self.train_freq = TrainFreq(self.train_freq.frequency * self.sequence_length, TrainFrequencyUnit.STEP)
+            per_round = self.train_freq.frequency
+            self.train_freq = TrainFreq(per_round * self.sequence_length, TrainFrequencyUnit.STEP)
             if self.gradient_steps > 0:
-                self.gradient_steps *= self.n_envs
+                # Updates are then counted from the sequences each rollout stored (_count_stored_sequences):
+                # one env's ratio even where episodes end before sequence_length steps.
+                self._sequences_per_round: int | None = per_round
+                self._sequences_seen = self._sequence_credit = 0
+
+    def _count_stored_sequences(self) -> None:
+        """Credit the sequences stored by the last rollout, once learning has started (as SB3 trains)."""
+        if getattr(self, "_sequences_per_round", None) is None:
+            return
+        stored = self.replay_buffer.n_sequences_stored
+        new = stored - self._sequences_seen if stored >= self._sequences_seen else stored  # (a new buffer counts anew)
+        self._sequences_seen = stored
+        if self.num_timesteps > self.learning_starts:
+            self._sequence_credit += new
+
+    def _due_updates(self, gradient_steps: int) -> int:
+        """The updates this ``train`` call makes: ``gradient_steps``, or those the stored sequences earned."""
+        per_round = getattr(self, "_sequences_per_round", None)
+        if per_round is None:
+            return gradient_steps
+        rounds, self._sequence_credit = divmod(self._sequence_credit, per_round)
+        return rounds * self.gradient_steps
 
     def _setup_learn(
         self,
@@ -597,9 +620,12 @@ class QMIX(OffPolicyAlgorithm):
         online utilities over available actions (double Q). Time-limit cuts are not terminations,
         so they bootstrap. With ``margin_loss_weight > 0`` the large-margin loss on expert-labelled steps is added
         (:meth:`_margin_loss`); with an ensemble, its members then take one step on the same batch.
-        Nothing happens while the buffer holds no finished episode or window yet.
+        Nothing happens while the buffer holds no finished episode or window yet. With an episodic
+        ``train_freq`` over several envs or windows, ``gradient_steps`` is replaced by the updates the
+        sequences stored since the last call earned.
         """
-        if self.replay_buffer.n_complete() == 0:
+        gradient_steps = self._due_updates(gradient_steps)
+        if self.replay_buffer.n_complete() == 0 or gradient_steps == 0:
             return  # no finished episode (or window) to learn from yet: a short first rollout of many envs
         self.policy.set_training_mode(True)
         optimizers = [self.policy.optimizer] + ([self.ensemble.optimizer] if self.ensemble is not None else [])
@@ -855,6 +881,7 @@ class QMIX(OffPolicyAlgorithm):
             if 0 < left < freq.frequency:
                 kwargs["train_freq"] = TrainFreq(left, TrainFrequencyUnit.STEP)
         rollout = super().collect_rollouts(*args, **kwargs)
+        self._count_stored_sequences()
         if not rollout.continue_training:
             self._end_episodes()
             self._last_obs = None  # type: ignore[assignment]  # the next learn() resets the envs

@@ -83,6 +83,7 @@ def main() -> None:
     parser.add_argument("--adapter", action="append", default=[], help="LABEL=PATH of an allocation-mode LoRA adapter")
     parser.add_argument("--decoding", default="joint", choices=["sequential", "joint"])
     parser.add_argument("--skip-base", action="store_true", help="leave out the base model")
+    parser.add_argument("--backend", default="auto", choices=["auto", "torch", "llama.cpp"], help="LLMPlanner backend")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--episode-seed", type=int, default=2_000_000)
     parser.add_argument("--results", default=None, help="write the JSON summary here")
@@ -96,7 +97,8 @@ def main() -> None:
     everys = [int(k) for k in args.every.split(",")]
     command = "python benchmarks/allocation_return.py " + " ".join(sys.argv[1:])
     print(f"# {command}\n# {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
-          f"torch threads {args.threads}, load average {os.getloadavg()[0]:.1f}", flush=True)  # fmt: skip
+          f"torch threads {args.threads}, CPU capability {torch.backends.cpu.get_cpu_capability()}, "
+          f"load average {os.getloadavg()[0]:.1f}", flush=True)  # fmt: skip
     rows: dict[str, dict[str, Any]] = {}
 
     def drive(name: str, planner: Any, queries: Callable[[], int] | None = None) -> None:
@@ -119,7 +121,8 @@ def main() -> None:
     models: list[tuple[str, Any]] = [] if args.skip_base else [("base Gemma 3 270M", {})]
     models += [(f"fine-tuned on {label}", {"adapter": path}) for label, path in (a.split("=", 1) for a in args.adapter)]
     for label, kwargs in models:
-        llm = LLMPlanner(mode="allocate", decoding=args.decoding, seed=0, progress=False, **kwargs)
+        llm = LLMPlanner(mode="allocate", decoding=args.decoding, seed=0, progress=False, backend=args.backend, **kwargs)
+        print(f"# {label}: backend {llm.backend}", flush=True)
         for k in everys:
             allocator = ExecutedAllocator(llm.allocate, k)
             drive(f"{label} ({args.decoding}), every {k}", allocator, lambda a=allocator: a.queries)

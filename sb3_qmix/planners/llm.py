@@ -218,6 +218,72 @@ def _cuda_available() -> bool:
     return torch.cuda.is_available()
 
 
+def _mode_and_prompt(
+    mode: str | None, prompt: Any, recorded: Mapping[str, Any], adapter: Any
+) -> tuple[str, PlanningPrompt | AllocationPrompt]:
+    """A planner's mode and prompt: as given, else the prompt's mode or the adapter's record; checked to agree.
+
+    :raises ValueError: for an unknown mode, a prompt of another mode, or an adapter trained
+        for another mode or prompt format (:func:`check_adapter_record`)
+    """
+    if mode is None:
+        mode = prompt.mode if prompt is not None and hasattr(prompt, "mode") else recorded.get("mode", "actions")
+    if mode not in MODES:
+        raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
+    if prompt is None:
+        prompt = default_prompt(mode, recorded.get("prompt") if recorded.get("mode", "actions") == mode else None)
+    if getattr(prompt, "mode", mode) != mode:
+        raise ValueError(
+            f"prompt {type(prompt).__name__} serves mode={prompt.mode!r}, not mode={mode!r}; pass a prompt of "
+            f"this mode ({'PlanningPrompt' if mode == 'actions' else 'AllocationPrompt'}) or leave prompt=None."
+        )
+    if recorded:
+        check_adapter_record(recorded, mode, prompt, adapter)
+    return mode, prompt
+
+
+def _backend_and_gguf(
+    backend: str, model: Any, adapter: Any, device: str | None, load_in_8bit: bool, model_cache: str | os.PathLike | None
+) -> tuple[str, Path | None]:
+    """The backend (:func:`choose_backend`) and the model's GGUF file, looked up only where llama.cpp may run it."""
+    gguf = None
+    if backend == "llama.cpp" or backend == "auto" and _llama_cpp_installed():
+        gguf = _gguf_of(model, adapter, model_cache)
+    return choose_backend(backend, model, adapter, device, load_in_8bit, gguf), gguf
+
+
+def _sampling_generator(seed: int | None) -> torch.Generator:
+    """The planner's own sampling generator: seeded, or from its own entropy (the global torch RNG is left alone)."""
+    import torch
+
+    generator = torch.Generator()
+    if seed is None:
+        generator.seed()
+    else:
+        generator.manual_seed(seed)
+    return generator
+
+
+def _attention_layout(model: Any) -> tuple[torch.device, Any, int | None, bool]:
+    """Where a model runs and how its attention masks are built.
+
+    :param model: the torch model, or None on the llama.cpp backend (the GGUF file's own weights;
+        sliding attention is llama.cpp's)
+    :return: ``(device, dtype, sliding_window, mask_per_layer_type)``: the sliding window when
+        some layers attend in one (else None), and whether the decoder takes a dict of masks per
+        layer type (Gemma 3's; other layer kinds are refused)
+    """
+    import torch
+
+    if model is None:
+        return torch.device("cpu"), None, None, True
+    config = model.config.get_text_config() if hasattr(model.config, "get_text_config") else model.config
+    layer_types = set(getattr(config, "layer_types", None) or [])
+    sliding_window = getattr(config, "sliding_window", None) if "sliding_attention" in layer_types else None
+    parameters = next(model.parameters())
+    return parameters.device, parameters.dtype, sliding_window, layer_types <= {"sliding_attention", "full_attention"}
+
+
 class LLMPlanner(BasePlanner):
     """A causal language model as expert planner (the paper's Vicuna/LLM planner).
 
@@ -313,92 +379,32 @@ class LLMPlanner(BasePlanner):
         llama_n_ctx: int = 4096,
     ) -> None:
         super().__init__(task)
-        import torch
-
         recorded = read_planner_config(adapter) if adapter is not None else {}
-        if mode is None:
-            mode = prompt.mode if prompt is not None and hasattr(prompt, "mode") else recorded.get("mode", "actions")
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        if prompt is None:
-            prompt = default_prompt(mode, recorded.get("prompt") if recorded.get("mode", "actions") == mode else None)
-        if getattr(prompt, "mode", mode) != mode:
-            raise ValueError(
-                f"prompt {type(prompt).__name__} serves mode={prompt.mode!r}, not mode={mode!r}; pass a prompt of "
-                f"this mode ({'PlanningPrompt' if mode == 'actions' else 'AllocationPrompt'}) or leave prompt=None."
-            )
-        if recorded:
-            check_adapter_record(recorded, mode, prompt, adapter)
+        mode, prompt = _mode_and_prompt(mode, prompt, recorded, adapter)
         if decoding not in ("sequential", "joint"):
             raise ValueError(f"decoding must be 'sequential' or 'joint', got {decoding!r}")
         self.mode, self.prompt, self.decoding = mode, prompt, decoding
-        gguf = None
-        if backend == "llama.cpp" or backend == "auto" and _llama_cpp_installed():
-            gguf = _gguf_of(model, adapter, model_cache)
+        chosen, gguf = _backend_and_gguf(backend, model, adapter, device, load_in_8bit, model_cache)
         #: ``"torch"`` or ``"llama.cpp"``: what scores the prompts
-        self.backend = choose_backend(backend, model, adapter, device, load_in_8bit, gguf)
+        self.backend = chosen
         self._llama: Any = None
         if self.backend == "llama.cpp":
-            assert gguf is not None
-            if tokenizer is not None:
-                raise ValueError("backend='llama.cpp' uses the GGUF file's own tokenizer; leave tokenizer=None.")
-            from sb3_qmix.planners.llm_llamacpp import LlamaCppScorer
-            from sb3_qmix.planners.llm_lora_gguf import cached_lora_gguf
-
-            lora = cached_lora_gguf(adapter, gguf, model_cache) if adapter is not None else None
-            self._llama = LlamaCppScorer(gguf, lora, n_threads=n_threads or 1, n_ctx=llama_n_ctx)
-            base = model if model is not None else (read_planner_config(adapter).get("base_model") if adapter else None)
-            self.model, self.tokenizer = None, self._llama.tokenizer
-            self.model_name = DEFAULT_MODEL if base in (None, DEFAULT_MODEL) else str(base)
-            identity = model_identity(None if self.model_name == DEFAULT_MODEL else self.model_name, gguf)
+            identity = self._load_llama_cpp(model, tokenizer, adapter, gguf, model_cache, n_threads, llama_n_ctx)
         else:
-            self.model, self.tokenizer, self.model_name = load_causal_lm(
-                model,
-                tokenizer,
-                adapter=adapter,
-                device=device,
-                dtype=dtype,
-                load_in_8bit=load_in_8bit,
-                local_files_only=local_files_only,
-                trust_remote_code=trust_remote_code,
-                cache=model_cache,
+            identity = self._load_torch(
+                model, tokenizer, adapter, device=device, dtype=dtype, load_in_8bit=load_in_8bit,
+                local_files_only=local_files_only, trust_remote_code=trust_remote_code, cache=model_cache,
                 progress=progress,
-            )
-            named = model if model is not None or adapter is None else read_planner_config(adapter).get("base_model")
-            identity = model_identity(self.model if not isinstance(named, (str, os.PathLike, type(None))) else named)
-        trained_template = recorded.get("chat_template")
-        if chat_template is None and trained_template is not None:
-            chat_template = ConversationTemplate(**trained_template)
-        self.conversation = conversation_template(self.tokenizer, self.model_name, chat_template)
-        if trained_template is not None and self.conversation != ConversationTemplate(**trained_template):
-            raise ValueError(
-                f"The adapter in {adapter} was fine-tuned with the chat template {trained_template}, not "
-                f"{tuple(self.conversation)}; its answers are learnt after those wrapper tokens. Fix: chat_template=None."
-            )
+            )  # fmt: skip
+        self.conversation = self._conversation_for(chat_template, recorded, adapter)
         self.use_prefix_cache = use_prefix_cache
         if temperature <= 0:
             raise ValueError(f"temperature must be positive, got {temperature}; use deterministic=True for argmax.")
         self.temperature = float(temperature)
-        self.generator = torch.Generator()
-        if seed is None:
-            self.generator.seed()  # its own entropy; the global torch RNG is left alone
-        else:
-            self.generator.manual_seed(seed)
+        self.generator = _sampling_generator(seed)
         pad = self.tokenizer.pad_token_id
         self.pad_id = int(pad if pad is not None else (self.tokenizer.eos_token_id or 0))
-        if self.model is None:  # llama.cpp: the GGUF file's own weights; sliding attention is llama.cpp's
-            self.device, self.dtype = torch.device("cpu"), None
-            self._sliding_window, self._mask_per_layer_type = None, True
-        else:
-            self.device = next(self.model.parameters()).device
-            self.dtype = next(self.model.parameters()).dtype
-            config = (
-                self.model.config.get_text_config() if hasattr(self.model.config, "get_text_config") else self.model.config
-            )
-            layer_types = set(getattr(config, "layer_types", None) or [])
-            self._sliding_window = getattr(config, "sliding_window", None) if "sliding_attention" in layer_types else None
-            # a dict of masks per layer type is what Gemma 3's decoder takes; other layer kinds are refused
-            self._mask_per_layer_type = layer_types <= {"sliding_attention", "full_attention"}
+        self.device, self.dtype, self._sliding_window, self._mask_per_layer_type = _attention_layout(self.model)
         self._adds_bos = self._detect_bos()
         self._prefix_cache: dict[tuple[int, ...], Any] = {}
         self._cues: dict[int, list[list[int]]] = {}
@@ -408,14 +414,69 @@ class LLMPlanner(BasePlanner):
         self.answer_cache = AnswerCache(cache) if cache is not None else None
         #: bumped by :meth:`reset_cache`: answers cached before it are not answers of the changed weights
         self._weights_generation = 0
-        self._cache_identity = [self.model_name, identity, self.backend, str(self.dtype), bool(load_in_8bit),
-                                _adapter_identity(adapter), mode, type(prompt).__name__,
-                                prompt.version, prompt.config() if hasattr(prompt, "config") else vars(prompt),
-                                tuple(self.conversation), decoding]  # fmt: skip
+        self._cache_identity = self._answer_cache_identity(identity, load_in_8bit, adapter)
         #: counters: ``queries`` (predict calls), ``answers`` (environments answered), ``decisions``
         #: (agent actions or landmarks chosen), ``invalid`` (always 0: every answer is a valid
         #: label by construction; kept for the interface servers share)
         self.stats = {"queries": 0, "answers": 0, "decisions": 0, "invalid": 0}
+
+    # -- construction ---------------------------------------------------------------------------
+
+    def _load_llama_cpp(
+        self,
+        model: Any,
+        tokenizer: Any,
+        adapter: str | os.PathLike | None,
+        gguf: Path | None,
+        model_cache: str | os.PathLike | None,
+        n_threads: int | None,
+        llama_n_ctx: int,
+    ) -> list[Any]:
+        """Open the GGUF file (and the adapter as a GGUF LoRA) in llama.cpp; return the weights' identity."""
+        assert gguf is not None
+        if tokenizer is not None:
+            raise ValueError("backend='llama.cpp' uses the GGUF file's own tokenizer; leave tokenizer=None.")
+        from sb3_qmix.planners.llm_llamacpp import LlamaCppScorer
+        from sb3_qmix.planners.llm_lora_gguf import cached_lora_gguf
+
+        lora = cached_lora_gguf(adapter, gguf, model_cache) if adapter is not None else None
+        self._llama = LlamaCppScorer(gguf, lora, n_threads=n_threads or 1, n_ctx=llama_n_ctx)
+        base = model if model is not None else (read_planner_config(adapter).get("base_model") if adapter else None)
+        self.model, self.tokenizer = None, self._llama.tokenizer
+        self.model_name = DEFAULT_MODEL if base in (None, DEFAULT_MODEL) else str(base)
+        return model_identity(None if self.model_name == DEFAULT_MODEL else self.model_name, gguf)
+
+    def _load_torch(self, model: Any, tokenizer: Any, adapter: str | os.PathLike | None, **load_options: Any) -> list[Any]:
+        """Load the model with transformers; return the weights' identity.
+
+        ``load_options`` are forwarded to :func:`~sb3_qmix.planners.llm_loading.load_causal_lm`.
+        """
+        self.model, self.tokenizer, self.model_name = load_causal_lm(model, tokenizer, adapter=adapter, **load_options)
+        named = model if model is not None or adapter is None else read_planner_config(adapter).get("base_model")
+        return model_identity(self.model if not isinstance(named, (str, os.PathLike, type(None))) else named)
+
+    def _conversation_for(
+        self, chat_template: str | ConversationTemplate | None, recorded: Mapping[str, Any], adapter: Any
+    ) -> ConversationTemplate:
+        """The chat template: the adapter's recorded one unless told otherwise; another than it was trained on is refused."""
+        trained_template = recorded.get("chat_template")
+        if chat_template is None and trained_template is not None:
+            chat_template = ConversationTemplate(**trained_template)
+        conversation = conversation_template(self.tokenizer, self.model_name, chat_template)
+        if trained_template is not None and conversation != ConversationTemplate(**trained_template):
+            raise ValueError(
+                f"The adapter in {adapter} was fine-tuned with the chat template {trained_template}, not "
+                f"{tuple(conversation)}; its answers are learnt after those wrapper tokens. Fix: chat_template=None."
+            )
+        return conversation
+
+    def _answer_cache_identity(self, identity: list[Any], load_in_8bit: bool, adapter: str | os.PathLike | None) -> list[Any]:
+        """What the persistent answer cache's keys name besides the prompt text (see ``cache=``)."""
+        prompt = self.prompt
+        return [self.model_name, identity, self.backend, str(self.dtype), bool(load_in_8bit),
+                _adapter_identity(adapter), self.mode, type(prompt).__name__,
+                prompt.version, prompt.config() if hasattr(prompt, "config") else vars(prompt),
+                tuple(self.conversation), self.decoding]  # fmt: skip
 
     @property
     def cache_hits(self) -> int:

@@ -119,7 +119,8 @@ class UpdatePhases(BaseCallback):
         return True
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
+    """:return: the command line."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", default="MlpPolicy")
     parser.add_argument("--total-timesteps", type=int, default=5_000_000)
@@ -167,37 +168,38 @@ def main() -> None:
         + " ".join(f"{k}={v}" for k, v in PREVIOUS_PRESET.items())
         + ")",
     )
-    args = parser.parse_args()
-    th.set_num_threads(args.threads)
+    return parser.parse_args()
 
+
+def _qmix_kwargs(args: argparse.Namespace) -> dict:
+    """The fast preset with the ``--set`` overrides, its learning rate decayed to ``--lr-final`` if given."""
     kwargs = {**FAST_PRESET, **parse_overrides(args.set)}
     if args.lr_final is not None:
         start_lr = kwargs["learning_rate"]
         start_lr = start_lr.start if isinstance(start_lr, LinearSchedule) else start_lr
         kwargs["learning_rate"] = LinearSchedule(start_lr, args.lr_final, end_fraction=1.0)
-    start = PROCESS_START
-    model = QMIX(args.policy, "simple_spread_v3", env_kwargs=dict(N=args.n_agents), seed=args.seed, **kwargs)
-    eval_env = VecMonitor(VecSimpleSpread(n_envs=args.eval_episodes, N=args.n_agents, seed=10_000))
-    timer = TimedEvaluation(
-        eval_env, args.eval_freq, args.eval_episodes, args.target, start, args.stop_at_target, args.stop_timesteps
-    )
+    return kwargs
+
+
+def _update_phases(args: argparse.Namespace) -> list[tuple[int, int | None, int | None]]:
+    """The :class:`UpdatePhases` rows of ``--early-gradient-steps`` and ``--late-updates``."""
     phases: list[tuple[int, int | None, int | None]] = []
     if args.early_gradient_steps:  # K updates until STEPS, then the preset's
         k, until = args.early_gradient_steps
         phases += [(0, k, None), (until, None, None)]
     if args.late_updates:
         phases.append(tuple(args.late_updates))
-    model.learn(args.total_timesteps, callback=[timer, UpdatePhases(phases)])
-    train_seconds = timer.train_seconds()
-    if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:
-        timer.evaluate()
+    return phases
 
+
+def _summary(args: argparse.Namespace, kwargs: dict, model: QMIX, timer: TimedEvaluation, train_seconds: float) -> dict:
+    """:return: the printed summary: throughput, updates, returns and the time to ``--target``."""
     # The final model once more on mpe2 itself (PettingZoo, not the port), as benchmarks/spread.py evaluates.
     mpe2_env = make_ma_vec_env("simple_spread_v3", n_envs=1, seed=10_000, env_kwargs=dict(N=args.n_agents))
     mpe2_mean, mpe2_std = evaluate_policy(model, mpe2_env, n_eval_episodes=100, deterministic=True)
 
     episodes = model.num_timesteps / model.max_episode_length
-    summary = dict(
+    return dict(
         policy=args.policy,
         settings=kwargs,
         threads=args.threads,
@@ -212,7 +214,24 @@ def main() -> None:
         target=args.target,
         seconds_to_target=None if timer.time_to_target is None else round(timer.time_to_target, 1),
     )
-    print(json.dumps(summary, default=repr))
+
+
+def main() -> None:
+    args = _parse_args()
+    th.set_num_threads(args.threads)
+
+    kwargs = _qmix_kwargs(args)
+    start = PROCESS_START
+    model = QMIX(args.policy, "simple_spread_v3", env_kwargs=dict(N=args.n_agents), seed=args.seed, **kwargs)
+    eval_env = VecMonitor(VecSimpleSpread(n_envs=args.eval_episodes, N=args.n_agents, seed=10_000))
+    timer = TimedEvaluation(
+        eval_env, args.eval_freq, args.eval_episodes, args.target, start, args.stop_at_target, args.stop_timesteps
+    )
+    model.learn(args.total_timesteps, callback=[timer, UpdatePhases(_update_phases(args))])
+    train_seconds = timer.train_seconds()
+    if not timer.rows or timer.rows[-1]["timesteps"] < model.num_timesteps:
+        timer.evaluate()
+    print(json.dumps(_summary(args, kwargs, model, timer, train_seconds), default=repr))
 
 
 if __name__ == "__main__":

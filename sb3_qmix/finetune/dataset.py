@@ -170,11 +170,7 @@ def collect_expert_dataset(
     if mode not in MODES:
         raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
     planner = planner if planner is not None else AStarPlanner(task=task)
-    if prompt is None:
-        own = getattr(planner, "prompt", None)
-        prompt = own if getattr(own, "mode", None) == mode else (PlanningPrompt() if mode == "actions" else AllocationPrompt())
-    if getattr(prompt, "mode", "actions") != mode:
-        raise ValueError(f"prompt {type(prompt).__name__} is for mode={prompt.mode!r}, not mode={mode!r}")
+    prompt = _record_prompt(prompt, planner, mode)
     rng = np.random.default_rng(seed)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -184,20 +180,38 @@ def collect_expert_dataset(
         while written < n_samples:
             actions, _ = planner.predict(obs, deterministic=True)
             for e in range(min(vec.num_envs, n_samples - written)):
-                if mode == "allocate":
-                    record = make_allocation_record(prompt, task, obs["obs"][e])  # type: ignore[arg-type]
-                else:
-                    record = make_record(prompt, task, obs["obs"][e], obs["action_mask"][e], actions[e])  # type: ignore[arg-type]
-                out.write(json.dumps(record) + "\n")
+                out.write(json.dumps(_step_record(mode, prompt, task, obs, actions, e)) + "\n")
                 written += 1
                 bar.update()
-            executed = np.array(actions, copy=True)
-            mask = obs["action_mask"].astype(bool)
-            flip = rng.random(executed.shape) < explore
-            for e, i in zip(*np.nonzero(flip), strict=True):
-                executed[e, i] = rng.choice(np.flatnonzero(mask[e, i]))
-            obs, _, _, _ = vec.step(executed)
+            obs, _, _, _ = vec.step(_explored(actions, obs["action_mask"], explore, rng))
     return path
+
+
+def _record_prompt(prompt: Any, planner: BasePlanner, mode: str) -> PlanningPrompt | AllocationPrompt:
+    """The records' prompt: as given, else (None) the planner's own if it is of this mode, else the mode's default."""
+    if prompt is None:
+        own = getattr(planner, "prompt", None)
+        prompt = own if getattr(own, "mode", None) == mode else (PlanningPrompt() if mode == "actions" else AllocationPrompt())
+    if getattr(prompt, "mode", "actions") != mode:
+        raise ValueError(f"prompt {type(prompt).__name__} is for mode={prompt.mode!r}, not mode={mode!r}")
+    return prompt
+
+
+def _step_record(mode: str, prompt: Any, task: TaskAdapter, obs: Any, actions: np.ndarray, e: int) -> dict[str, Any]:
+    """The record of environment ``e``'s state: the optimal allocation, or the expert's joint action."""
+    if mode == "allocate":
+        return make_allocation_record(prompt, task, obs["obs"][e])
+    return make_record(prompt, task, obs["obs"][e], obs["action_mask"][e], actions[e])
+
+
+def _explored(actions: np.ndarray, action_mask: np.ndarray, explore: float, rng: np.random.Generator) -> np.ndarray:
+    """The actions executed: the expert's, each agent's replaced by a random available one with probability ``explore``."""
+    executed = np.array(actions, copy=True)
+    mask = action_mask.astype(bool)
+    flip = rng.random(executed.shape) < explore
+    for e, i in zip(*np.nonzero(flip), strict=True):
+        executed[e, i] = rng.choice(np.flatnonzero(mask[e, i]))
+    return executed
 
 
 def read_dataset(path_or_records: str | os.PathLike | Iterable[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -137,7 +137,8 @@ def fmt_ci(values, digits: int = 1) -> str:
     return f"{float(mean):.{digits}f} ± {float(half):.{digits}f}"
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
+    """:return: the command line."""
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=60_000, help="env steps of training per run")
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2])
@@ -158,13 +159,16 @@ def main() -> None:
     parser.add_argument("--csv", default="docs/expert_curves.csv")
     parser.add_argument("--png", default="docs/expert_curves.png")
     parser.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="QMIX keyword overrides")
-    args = parser.parse_args()
-    th.set_num_threads(args.threads)
-    overrides = parse_overrides(args.set)
+    return parser.parse_args()
 
+
+def _train_runs(args: argparse.Namespace, overrides: dict) -> tuple[list[dict], dict[str, tuple[float, float]], float]:
+    """Train every seed of every arm in ``--workers`` processes; evaluate the references meanwhile.
+
+    :return: the runs' results, each reference's (curve-episodes, final-episodes) return, and the wall time
+    """
     wall = time.perf_counter()
     jobs = [(seed, arm) for seed in args.seeds for arm in args.arms]
-    results = []
     with concurrent.futures.ProcessPoolExecutor(args.workers, mp_context=multiprocessing.get_context("spawn")) as pool:
         futures = [pool.submit(run_one, args, seed, arm, overrides) for seed, arm in jobs]
         # Baselines in the parent while the workers train: same episodes as the curves and the final eval.
@@ -173,16 +177,23 @@ def main() -> None:
             refs[name] = (evaluate(make(), args.n_agents, args.eval_episodes), evaluate(make(), args.n_agents, args.episodes))
         results = [f.result() for f in futures]
     wall = time.perf_counter() - wall
-    rand_curve, scripted_curve = refs["uniform random"][0], refs["Hungarian scripted"][0]
-    targets = {g: rand_curve + g * (scripted_curve - rand_curve) for g in args.gap}
+    return results, refs, wall
 
-    with open(args.csv, "w", newline="") as f:
+
+def _write_curves(path: str, results: list[dict]) -> None:
+    """The curves as CSV rows: arm, seed, env steps, evaluation return."""
+    with open(path, "w", newline="") as f:
         writer = csv.writer(f)
         writer.writerow(["arm", "seed", "env_steps", "eval_return"])
         for r in results:
             for step, ret in r["curve"]:
                 writer.writerow([r["arm"], r["seed"], step, f"{ret:.3f}"])
 
+
+def _plot_curves(
+    args: argparse.Namespace, results: list[dict], rand_curve: float, scripted_curve: float, targets: dict[float, float]
+) -> None:
+    """Mean and 95% t-interval over seeds of each arm's curve, with the references, into ``--png``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -207,6 +218,11 @@ def main() -> None:
     fig.tight_layout()
     fig.savefig(args.png, dpi=120)
 
+
+def _print_report(
+    args: argparse.Namespace, results: list[dict], refs: dict, targets: dict[float, float], overrides: dict, wall: float
+) -> None:
+    """The settings line and the markdown table: per run, per arm (mean and 95% CI) and the references."""
     print(
         f"\nsimple_spread N={args.n_agents}, VecSimpleSpread x8, {args.policy}, K={args.ensemble_size}, "
         f"{args.steps} env steps per run, seeds {args.seeds}, target_query_rate={args.target_query_rate}, "
@@ -231,6 +247,18 @@ def main() -> None:
     for name, (_, final) in refs.items():
         print(f"| {name} | - | {final:.1f} |" + " |" * (len(args.gap) + 4))
     print(f"\nwrote {args.csv} and {args.png}")
+
+
+def main() -> None:
+    args = _parse_args()
+    th.set_num_threads(args.threads)
+    overrides = parse_overrides(args.set)
+    results, refs, wall = _train_runs(args, overrides)
+    rand_curve, scripted_curve = refs["uniform random"][0], refs["Hungarian scripted"][0]
+    targets = {g: rand_curve + g * (scripted_curve - rand_curve) for g in args.gap}
+    _write_curves(args.csv, results)
+    _plot_curves(args, results, rand_curve, scripted_curve, targets)
+    _print_report(args, results, refs, targets, overrides, wall)
 
 
 if __name__ == "__main__":

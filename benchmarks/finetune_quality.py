@@ -289,16 +289,39 @@ def allocation_references(seed: int) -> dict[str, Any]:
 
 def allocation_main(args: argparse.Namespace) -> None:
     """Allocation mode: agreement with the optimal allocation against training samples, fine-tune time, team return."""
-    from sb3_qmix.finetune import collect_expert_dataset, finetune_planner, read_dataset
-    from sb3_qmix.planners import AStarPlanner, LLMPlanner
+    from sb3_qmix.planners import AStarPlanner
     from sb3_qmix.planners.allocation import AllocationPrompt
 
     out, summary = start_run(args)
     sweep = sorted(int(n) for n in args.sweep.split(","))
-    env_kwargs = {"N": args.n_agents}
     # one prompt for the records, the fine-tune and (through the adapter's record) the tuned planner
     prompt = AllocationPrompt(facts=args.alloc_prompt == "facts")
     summary["prompt_format"] = prompt.version
+    train, heldout = collect_allocation_records(args, out, prompt, sweep, summary)
+    summary["agreement"] = {name: allocation_agreement(fn, heldout) for name, fn in allocation_references(args.seed).items()}
+    for name in list(summary["agreement"]):
+        report_allocation(summary, name)
+    summary["team_return"] = {}
+    drive_allocation(args, out, summary, "A*", AStarPlanner())
+    if not args.skip_base:
+        measure_base_allocation(args, out, prompt, heldout, summary)
+    summary["finetunes"] = []
+    for n in sweep:
+        allocation_sweep_point(args, out, prompt, train, heldout, summary, n)
+    summary["load_after"] = load_avg()
+    save_summary(args, out, summary)
+
+
+def collect_allocation_records(
+    args: argparse.Namespace, out: Path, prompt: Any, sweep: list[int], summary: dict[str, Any]
+) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """Collect the optimal-allocation records (OUT/train.jsonl, OUT/heldout.jsonl); note their conflict shares.
+
+    :return: the training records (reordered to ``--conflict-share`` when given) and the held-out records
+    """
+    from sb3_qmix.finetune import collect_expert_dataset, read_dataset
+
+    env_kwargs = {"N": args.n_agents}
     train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep + [args.pool or 0]), path=out / "train.jsonl",
                                         seed=args.seed, mode="allocate", prompt=prompt, explore=args.explore,
                                         env_kwargs=env_kwargs, progress=False)  # fmt: skip
@@ -314,86 +337,124 @@ def allocation_main(args: argparse.Namespace) -> None:
         train = with_conflict_share(train, args.conflict_share, args.seed)
         summary["conflict_share"]["train_used"] = [float(nearest_conflicts(train[:n]).mean()) for n in sweep]
     print(f"  conflict states (two agents' nearest landmarks coincide): {summary['conflict_share']}", flush=True)
-    summary["agreement"] = {name: allocation_agreement(fn, heldout) for name, fn in allocation_references(args.seed).items()}
+    return train, heldout
 
-    def report(name: str) -> None:
-        v = summary["agreement"][name]
-        keys = ("state_agreement_on_conflicts", "state_agreement_elsewhere")
-        hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
-        print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
-              f"(conflict states {hard}, others {easy})", flush=True)  # fmt: skip
 
-    for name in list(summary["agreement"]):
-        report(name)
-    summary["team_return"] = {}
+def report_allocation(summary: dict[str, Any], name: str) -> None:
+    """Print the summary's allocation agreement ``name``: per agent, per state, on conflict states and elsewhere."""
+    v = summary["agreement"][name]
+    keys = ("state_agreement_on_conflicts", "state_agreement_elsewhere")
+    hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
+    print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
+          f"(conflict states {hard}, others {easy})", flush=True)  # fmt: skip
 
-    def save() -> None:  # after every measurement: a run stopped early keeps what it measured
-        (out / "summary.json").write_text(json.dumps(summary, indent=2))
-        if args.results:
-            Path(args.results).parent.mkdir(parents=True, exist_ok=True)
-            Path(args.results).write_text(json.dumps(summary, indent=2))
 
-    def drive(name: str, planner: Any) -> None:
-        if args.episodes < 1:
-            return
-        summary["team_return"][name] = value = team_returns(planner, args.episodes, args.n_agents, args.episode_seed,
-                                                             args.seed)  # fmt: skip
-        print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
-        save()
+def save_summary(args: argparse.Namespace, out: Path, summary: dict[str, Any]) -> None:
+    """Write OUT/summary.json (and ``--results``).
 
-    drive("A*", AStarPlanner())
-    if not args.skip_base:
-        base = LLMPlanner(mode="allocate", prompt=prompt, seed=args.seed, progress=False)
-        for decoding in ("sequential", "joint"):
-            base.decoding = decoding
-            name = f"base Gemma 3 270M, zero-shot ({decoding})"
-            summary["agreement"][name] = allocation_agreement(base.allocate, heldout)
-            report(name)
-        base.decoding = "sequential"
-        drive("base Gemma 3 270M + A* (sequential)", base)
-    summary["finetunes"] = []
-    for n in sweep:
-        adapter = out / f"lora-{n}"
-        if args.reuse_adapters and (adapter / "adapter_config.json").is_file():
-            row = {"n_train": n, "adapter": str(adapter), "reused": True}  # trained by an earlier run: no times
-            tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
-            for decoding in ("sequential", "joint"):
-                tuned.decoding = decoding
-                summary["agreement"][f"fine-tuned on {n} ({decoding})"] = row[decoding] = allocation_agreement(
-                    tuned.allocate, heldout
-                )
-                report(f"fine-tuned on {n} ({decoding})")
-            summary["finetunes"].append(row)
-            save()
-            continue
-        load, start, cpu = load_avg(), time.perf_counter(), time.process_time()
-        result = finetune_planner(
-            train[:n], None, adapter, mode="allocate", prompt=prompt, lora_r=args.lora_r,
-            lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
-            learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
-            lora_layers=args.lora_layers,
-            training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
-        )  # fmt: skip
-        row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4), "load_before": load,
-               "load_after": load_avg(),
-               "seconds": round(time.perf_counter() - start, 1), "cpu_seconds": round(time.process_time() - cpu, 1),
-               "adapter": str(adapter)}  # fmt: skip
-        tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
-        for decoding in ("sequential", "joint"):
-            tuned.decoding = decoding
-            name = f"fine-tuned on {n} ({decoding})"
-            summary["agreement"][name] = row[decoding] = allocation_agreement(tuned.allocate, heldout)
-            report(name)
+    Allocation mode saves after every measurement: a run stopped early keeps what it measured.
+    """
+    (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.results:
+        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.results).write_text(json.dumps(summary, indent=2))
+
+
+def drive_allocation(args: argparse.Namespace, out: Path, summary: dict[str, Any], name: str, planner: Any) -> None:
+    """Team return of ``planner`` over ``--episodes`` episodes (none with 0) into the summary, saved."""
+    if args.episodes < 1:
+        return
+    summary["team_return"][name] = value = team_returns(planner, args.episodes, args.n_agents, args.episode_seed,
+                                                         args.seed)  # fmt: skip
+    print(f"  team return {name}: {value['mean']:.2f} ± {value['std']:.2f}", flush=True)
+    save_summary(args, out, summary)
+
+
+def measure_base_allocation(
+    args: argparse.Namespace, out: Path, prompt: Any, heldout: list[dict[str, Any]], summary: dict[str, Any]
+) -> None:
+    """The base model's zero-shot agreement under both decodings, and its team return (sequential decoding)."""
+    from sb3_qmix.planners import LLMPlanner
+
+    base = LLMPlanner(mode="allocate", prompt=prompt, seed=args.seed, progress=False)
+    for decoding in ("sequential", "joint"):
+        base.decoding = decoding
+        name = f"base Gemma 3 270M, zero-shot ({decoding})"
+        summary["agreement"][name] = allocation_agreement(base.allocate, heldout)
+        report_allocation(summary, name)
+    base.decoding = "sequential"
+    drive_allocation(args, out, summary, "base Gemma 3 270M + A* (sequential)", base)
+
+
+def allocation_sweep_point(
+    args: argparse.Namespace,
+    out: Path,
+    prompt: Any,
+    train: list[dict[str, Any]],
+    heldout: list[dict[str, Any]],
+    summary: dict[str, Any],
+    n: int,
+) -> None:
+    """One ``--sweep`` count: fine-tune on the first ``n`` records, measure agreement and team return; saved.
+
+    With ``--reuse-adapters`` an adapter an earlier run left in OUTPUT_DIR/lora-N is measured
+    instead (agreement only).
+    """
+    adapter = out / f"lora-{n}"
+    if args.reuse_adapters and (adapter / "adapter_config.json").is_file():
+        row = {"n_train": n, "adapter": str(adapter), "reused": True}  # trained by an earlier run: no times
+        tuned_allocation_agreement(args, adapter, n, heldout, summary, row)
         summary["finetunes"].append(row)
-        print(f"fine-tuned on {n}: {result.steps} steps, {row['seconds']} s wall, {row['cpu_seconds']} s CPU, "
-              f"loss {result.train_loss:.3f}", flush=True)  # fmt: skip
-        save()
-        for decoding in args.drive_decodings.split(","):
-            tuned.decoding = decoding
-            drive(f"fine-tuned on {n} + A* ({decoding})", tuned)
-        del tuned
-    summary["load_after"] = load_avg()
-    save()
+        save_summary(args, out, summary)
+        return
+    result, row = finetune_allocation(args, prompt, train[:n], adapter, n)
+    tuned = tuned_allocation_agreement(args, adapter, n, heldout, summary, row)
+    summary["finetunes"].append(row)
+    print(f"fine-tuned on {n}: {result.steps} steps, {row['seconds']} s wall, {row['cpu_seconds']} s CPU, "
+          f"loss {result.train_loss:.3f}", flush=True)  # fmt: skip
+    save_summary(args, out, summary)
+    for decoding in args.drive_decodings.split(","):
+        tuned.decoding = decoding
+        drive_allocation(args, out, summary, f"fine-tuned on {n} + A* ({decoding})", tuned)
+
+
+def finetune_allocation(
+    args: argparse.Namespace, prompt: Any, train: list[dict[str, Any]], adapter: Path, n: int
+) -> tuple[Any, dict[str, Any]]:
+    """Fine-tune an allocation adapter on ``train``, timed.
+
+    :return: the fine-tune's result and the sweep's row for it (steps, loss, load, wall and CPU seconds)
+    """
+    from sb3_qmix.finetune import finetune_planner
+
+    load, start, cpu = load_avg(), time.perf_counter(), time.process_time()
+    result = finetune_planner(
+        train, None, adapter, mode="allocate", prompt=prompt, lora_r=args.lora_r,
+        lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
+        learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
+        lora_layers=args.lora_layers,
+        training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
+    )  # fmt: skip
+    row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4), "load_before": load,
+           "load_after": load_avg(),
+           "seconds": round(time.perf_counter() - start, 1), "cpu_seconds": round(time.process_time() - cpu, 1),
+           "adapter": str(adapter)}  # fmt: skip
+    return result, row
+
+
+def tuned_allocation_agreement(
+    args: argparse.Namespace, adapter: Path, n: int, heldout: list[dict[str, Any]], summary: dict[str, Any], row: dict
+) -> Any:
+    """Agreement of a fine-tuned adapter under both decodings, into the summary and ``row``; :return: its planner."""
+    from sb3_qmix.planners import LLMPlanner
+
+    tuned = LLMPlanner(adapter=adapter, seed=args.seed, progress=False)
+    for decoding in ("sequential", "joint"):
+        tuned.decoding = decoding
+        name = f"fine-tuned on {n} ({decoding})"
+        summary["agreement"][name] = row[decoding] = allocation_agreement(tuned.allocate, heldout)
+        report_allocation(summary, name)
+    return tuned
 
 
 def parse_args() -> argparse.Namespace:
@@ -617,10 +678,7 @@ def write_summary(
     args: argparse.Namespace, out: Path, summary: dict[str, Any], result: Any, n_train: int, n_heldout: int
 ) -> None:
     """Write OUT/summary.json (and ``--results``) and the Markdown tables OUT/summary.md, and print them."""
-    (out / "summary.json").write_text(json.dumps(summary, indent=2))
-    if args.results:
-        Path(args.results).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.results).write_text(json.dumps(summary, indent=2))
+    save_summary(args, out, summary)
     lines = [
         f"`{summary['command']}`", "", f"{summary['machine']}; load average before {summary['load_before']}, "
         f"after {summary['load_after']}", "",

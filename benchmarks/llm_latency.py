@@ -46,6 +46,7 @@ import platform
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -278,7 +279,8 @@ class _Query:
         self.predict = fn
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
+    """:return: the command line."""
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--sweep", action="store_true", help="both modes at N = --sweep-n (see the module docstring)")
     parser.add_argument("--sweep-n", default="3,5,8")
@@ -300,17 +302,25 @@ def main() -> None:
     parser.add_argument("--adapter", default=None, help="--backends: a fine-tuned allocation adapter compared too")
     parser.add_argument("--torch-dtype", default="float32", help="--backends: the torch backend's dtype")
     parser.add_argument("--skip-base-agreement", action="store_true", help="--backends: only the adapter's agreement")
-    args = parser.parse_args()
+    return parser.parse_args()
+
+
+def main() -> None:
+    args = _parse_args()
     if args.backends:
         backends_main(args)
         return
     if args.sweep:
         sweep(args)
         return
+    variants_main(args)
 
+
+def variants_main(args: argparse.Namespace) -> None:
+    """Latency and invalid-answer rate of the ``--variants`` of the planner (see the module docstring)."""
     import torch
 
-    from sb3_qmix.planners import LLMPlanner, PlannerError
+    from sb3_qmix.planners import LLMPlanner
 
     torch.set_num_threads(args.threads)
     batch = observations(args.n_agents, args.warmup + args.queries, args.seed)
@@ -326,6 +336,16 @@ def main() -> None:
     cues = sum(len(c) for c in shipped.cue_ids(args.n_agents))
     run = len(state) + cues
     print(f"prompt tokens: {len(prefix)} fixed (cached) + {len(state)} state + {cues} cues = {run} run per query")
+
+    rows = _time_variants(args, shipped, batch)
+    _print_variants(rows)
+    if args.unconstrained:
+        _unconstrained_generation(args, shipped, batch)
+
+
+def _time_variants(args: argparse.Namespace, shipped: Any, batch: list[dict[str, np.ndarray]]) -> list[tuple]:
+    """Time each ``--variants`` planner; :return: rows of variant, dtype, timing and invalid-answer rate."""
+    from sb3_qmix.planners import LLMPlanner
 
     rows = []
     for variant in args.variants.split(","):
@@ -344,25 +364,33 @@ def main() -> None:
         print(f"  {variant:<16} done", flush=True)
         if variant == "no-prefix-cache":
             shipped.use_prefix_cache = True
+    return rows
 
+
+def _print_variants(rows: list[tuple]) -> None:
+    """The table of :func:`_time_variants`' rows."""
     print(f"# backend torch: {cpu_label('torch')}")
     print(f"\n{'variant':<16} {'dtype':<9} {'median ms':>10} {'p90 ms':>8} {'CPU ms':>8} {'invalid':>8}")
     for variant, dtype, t, invalid in rows:
         print(f"{variant:<16} {dtype:<9} {t['median_ms']:10.0f} {t['p90_ms']:8.0f} {t['cpu_median_ms']:8.0f} {invalid:8.1%}")
     print("(CPU ms = process time; wall exceeds it when other processes share the cores)")
 
-    if args.unconstrained:
-        planner = LLMPlanner(shipped.model, shipped.tokenizer, seed=args.seed)  # the float32 weights now
-        invalid, t0 = 0, time.perf_counter()
-        for obs in batch[: args.unconstrained]:
-            text = planner.generate(obs, max_new_tokens=8 * args.n_agents)[0]
-            try:
-                planner.prompt.parse_answer(text, args.n_agents, obs["action_mask"])
-            except PlannerError:
-                invalid += 1
-        seconds = (time.perf_counter() - t0) / args.unconstrained
-        print(f"\nunconstrained greedy generation: {invalid}/{args.unconstrained} invalid answers "
-              f"({invalid / args.unconstrained:.0%}), {seconds:.1f} s per answer; e.g. {text!r}")  # fmt: skip
+
+def _unconstrained_generation(args: argparse.Namespace, shipped: Any, batch: list[dict[str, np.ndarray]]) -> None:
+    """How often plain greedy generation answers invalidly on the first ``--unconstrained`` states, and its time."""
+    from sb3_qmix.planners import LLMPlanner, PlannerError
+
+    planner = LLMPlanner(shipped.model, shipped.tokenizer, seed=args.seed)  # the float32 weights now
+    invalid, t0 = 0, time.perf_counter()
+    for obs in batch[: args.unconstrained]:
+        text = planner.generate(obs, max_new_tokens=8 * args.n_agents)[0]
+        try:
+            planner.prompt.parse_answer(text, args.n_agents, obs["action_mask"])
+        except PlannerError:
+            invalid += 1
+    seconds = (time.perf_counter() - t0) / args.unconstrained
+    print(f"\nunconstrained greedy generation: {invalid}/{args.unconstrained} invalid answers "
+          f"({invalid / args.unconstrained:.0%}), {seconds:.1f} s per answer; e.g. {text!r}")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -167,6 +167,37 @@ def test_benchmark_seeds_take_a_count_or_a_list(tmp_path, capsys):
     assert "expected a count such as 3 or a list such as 1,2" in capsys.readouterr().err
 
 
+HOLD_LOCK = """
+import sys, time
+from sb3_qmix.experiments.run_lock import RunLock
+with RunLock(sys.argv[1]):
+    print("held", flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_run_another_process_is_training_is_left_to_it(tmp_path, capsys):
+    suite_path = make_suite(tmp_path, steps=200, seeds=1)
+    runs = tmp_path / "runs"
+    run_dir = runs / "tiny" / "seed_0"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(run_dir)], stdout=subprocess.PIPE, text=True)
+    try:
+        assert holder.stdout is not None and holder.stdout.readline().strip() == "held"
+        assert main(["benchmark", str(suite_path), "--runs-dir", str(runs), "--dry-run"]) == 0
+        assert f"tiny seed 0: running (pid {holder.pid} on " in capsys.readouterr().out
+        assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0
+        out = capsys.readouterr().out
+        assert "tiny seed 0: left to the process training it" in out and f"pid {holder.pid}" in out
+        assert "1 trained, 0 already finished, 0 failed, 1 left to the other process training them" in out
+        assert not (run_dir / "result.json").exists() and not (run_dir / "error.txt").exists()
+    finally:
+        holder.kill()
+        holder.wait()
+    # The kernel dropped the killed holder's lock: nothing stale to delete.
+    assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 0
+    assert (run_dir / "result.json").is_file() and "1 trained" in capsys.readouterr().out
+
+
 @pytest.mark.slow  # two interpreter starts and a kill: ~20 s
 def test_killed_benchmark_process_restarts_from_its_last_checkpoint(tmp_path):
     suite_path = make_suite(tmp_path, steps=6000, checkpoint=400, seeds=1)

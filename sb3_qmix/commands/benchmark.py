@@ -89,10 +89,11 @@ def _run(args: argparse.Namespace) -> int:
         suite, runs_dir, workers=args.workers, experiments=args.experiments, total_timesteps=args.total_timesteps,
         threads=args.threads, verbose=int(args.verbose), launcher=args.launcher, address=args.address,
     )  # fmt: skip
-    counts = {status: sum(r.status == status for r in outcome.runs) for status in ("done", "skipped", "failed")}
+    counts = {status: sum(r.status == status for r in outcome.runs) for status in ("done", "skipped", "failed", "busy")}
+    busy = f", {counts['busy']} left to the other process training them" if counts["busy"] else ""
     print(
         f"\n{len(outcome.runs)} runs in {outcome.wall_time:.0f} s: {counts['done']} trained, "
-        f"{counts['skipped']} already finished, {counts['failed']} failed"
+        f"{counts['skipped']} already finished, {counts['failed']} failed{busy}"
     )
     for failed in outcome.failed:
         print(f"  FAILED {failed.experiment} seed {failed.seed}: {failed.error} (see its error.txt)")

@@ -75,7 +75,9 @@ class RunOutcome:
 
     :param experiment: experiment name.
     :param seed: seed.
-    :param status: ``"skipped"`` (finished before), ``"done"`` (finished now) or ``"failed"``.
+    :param status: ``"skipped"`` (finished before), ``"done"`` (finished now), ``"failed"``, or
+        ``"busy"`` (another process is training it: its ``run.lock`` is held, see
+        :mod:`~sb3_qmix.experiments.run_lock`).
     :param result: the contents of ``result.json`` (finished runs).
     :param error: the error message (failed runs).
     """
@@ -106,12 +108,16 @@ def run_dir_of(runs_dir: str | os.PathLike[str], experiment: str, seed: int) -> 
 
 
 def run_status(run_dir: str | os.PathLike[str]) -> str:
-    """:return: ``"done"``, ``"resume from step N"`` or ``"new"``."""
+    """:return: ``"done"``, ``"running (pid N on HOST)"``, ``"resume from step N"`` or ``"new"``."""
     from sb3_qmix.experiments.checkpoints import latest_checkpoint
+    from sb3_qmix.experiments.run_lock import run_holder
 
     run_dir = Path(run_dir)
     if (run_dir / RESULT_FILE).is_file():
         return "done"
+    holder = run_holder(run_dir)
+    if holder is not None:
+        return f"running ({holder})"
     checkpoint = latest_checkpoint(run_dir / "checkpoints")
     return f"resume from step {checkpoint.num_timesteps}" if checkpoint is not None else "new"
 
@@ -138,14 +144,20 @@ def train_run(job: RunJob) -> RunOutcome:
     """Train one run to its end (resuming from its latest checkpoint) and write ``result.json``.
 
     Errors are caught: the traceback goes to ``error.txt`` in the run folder and the outcome is
-    ``"failed"`` (``KeyboardInterrupt`` is not caught: it stops the suite).
+    ``"failed"`` (``KeyboardInterrupt`` is not caught: it stops the suite). The run's lock is held
+    meanwhile: a run another process is training is left to it (``"busy"``).
 
     :param job: the run.
     :return: its outcome.
     """
+    from sb3_qmix.experiments.run_lock import RunBusyError, RunLock
+
     run_dir = Path(job.run_dir)
     try:
-        result = _train(job)
+        with RunLock(run_dir):
+            result = _train(job)
+    except RunBusyError as exc:
+        return RunOutcome(job.experiment, job.seed, "busy", error=str(exc))
     except Exception as exc:  # noqa: BLE001 (one failed run must not stop the others)
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "error.txt").write_text(traceback.format_exc())
@@ -513,5 +525,7 @@ def _report(outcome: SuiteOutcome, result: RunOutcome) -> None:
             f"{result.experiment} seed {result.seed}: done, final return {r['final_return']:.2f} ({r['wall_time']:.0f} s)",
             flush=True,
         )
+    elif result.status == "busy":
+        print(f"{result.experiment} seed {result.seed}: left to the process training it: {result.error}", flush=True)
     else:
         print(f"{result.experiment} seed {result.seed}: FAILED: {result.error}", flush=True)

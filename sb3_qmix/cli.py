@@ -16,6 +16,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import os
 import pkgutil
 import sys
 from collections.abc import Callable, Sequence
@@ -87,7 +88,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``sb3-qmix``.
 
     Ctrl-C prints one line (with the command's ``on_interrupt`` hint, when it sets one) and
-    returns 130, the shell's code for an interrupted command.
+    returns 130, the shell's code for an interrupted command. A closed output pipe (``sb3-qmix
+    benchmark --dry-run | head``) ends the command quietly with 141, as ``SIGPIPE`` would.
 
     :param argv: arguments (``sys.argv[1:]`` when None)
     :return: the exit code
@@ -104,6 +106,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         hint = getattr(args, "on_interrupt", None)
         print(f"\nsb3-qmix {args.command}: interrupted." + (f" {hint}" if hint else ""), file=sys.stderr)
         return 130
+    except BrokenPipeError:
+        # The reader is gone: point stdout at /dev/null so that the flush at exit does not raise again
+        # (the Python documentation's recipe for SIGPIPE).
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
     return int(code or 0)
 
 

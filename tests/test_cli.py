@@ -84,6 +84,16 @@ def test_python_dash_m_entry_point():
     assert result.returncode == 0 and "RUNS_DIR" in result.stdout
 
 
+def test_closed_output_pipe_ends_quietly():
+    # `sb3-qmix benchmark --dry-run | head`: the reader leaves before the listing is written.
+    command = [sys.executable, "-m", "sb3_qmix", "benchmark", "examples/configs/real_envs_suite.yaml", "--dry-run"]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert process.stdout is not None and process.stderr is not None
+    process.stdout.close()
+    err = process.stderr.read().decode()
+    assert process.wait(timeout=120) == 141 and "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
 def test_train_bad_config_exit_code(tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     bad.write_text("algorithm: {learning_rat: 1e-3}\n")

@@ -35,3 +35,10 @@ experiments:
   - name: rware_qmix_expert_rnn
     config: rware_qmix_expert.yaml
     overrides: {policy: RnnPolicy}
+  # ... and the arms it is compared with, with the same recurrent agents
+  - name: rware_qmix_rnn
+    config: rware_qmix.yaml
+    overrides: {policy: RnnPolicy}
+  - name: rware_control_random_rnn
+    config: rware_control_random.yaml
+    overrides: {policy: RnnPolicy}

@@ -30,8 +30,9 @@ experiments:
     overrides:
       algorithm: {exploration_fraction: 0.1, learning_rate: {start: 1.0e-3, end: 1.0e-4}}
   # The same recipe with recurrent agents (GRU, EPyMARL's agent for RWARE): a greedy MLP agent that
-  # sees 3x3 cells has no memory and can loop (seed 1 of rware_qmix_expert scores 12.0 greedy, 14.6
-  # with 2% random actions); an update costs 2.5x the MLP's.
+  # sees 3x3 cells has no memory and can loop (seed 1 of rware_qmix_expert scores 12.0 greedy, 14.35
+  # with 2% random actions); an update costs 2.5x the MLP's. 1M steps: 24.98 over 3 seeds, against
+  # 13.90 for rware_qmix_expert (docs/results.md, "Recurrent agents: the target met").
   - name: rware_qmix_expert_rnn
     config: rware_qmix_expert.yaml
     overrides: {policy: RnnPolicy}

@@ -51,7 +51,7 @@ class RunLock:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
-            holder = os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"
+            holder = _holder_of(fd)
             os.close(fd)
             raise RunBusyError(self.run_dir, holder) from None
         os.ftruncate(fd, 0)
@@ -67,10 +67,23 @@ class RunLock:
 
 def run_holder(run_dir: str | os.PathLike[str]) -> str | None:
     """:return: who holds the run's lock (``"pid N on HOST"``), or ``None`` when no process does."""
-    if not (Path(run_dir) / LOCK_FILE).is_file():
-        return None
+    path = Path(run_dir) / LOCK_FILE
     try:
-        with RunLock(run_dir):
-            return None
-    except RunBusyError as exc:
-        return exc.holder
+        import fcntl
+    except ImportError:  # Windows: runs are not locked
+        return None
+    if not path.is_file():
+        return None
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)  # a probe: it fails only under a holder's exclusive lock
+    except BlockingIOError:
+        return _holder_of(fd)
+    finally:
+        os.close(fd)  # (also drops the probe's shared lock)
+    return None
+
+
+def _holder_of(fd: int) -> str:
+    """:return: what the lock's holder wrote into the file (``"pid N on HOST"``)."""
+    return os.pread(fd, 200, 0).decode(errors="replace").strip() or "another process"

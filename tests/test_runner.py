@@ -325,3 +325,24 @@ def test_no_readable_checkpoint_names_the_folders_to_delete(tmp_path, monkeypatc
     assert main(["benchmark", str(suite_path), "--runs-dir", str(runs)]) == 1
     out = capsys.readouterr().out
     assert f"Fix: delete {checkpoint.path}" in out
+
+
+def test_references_without_a_scripted_return_are_measured_again(tmp_path, monkeypatch):
+    """A references.json written before the env had a scripted policy is refreshed; a complete one is reused."""
+    from sb3_qmix.experiments import evaluation
+    from sb3_qmix.experiments.config import config_from_dict
+    from sb3_qmix.experiments.runner import ensure_references
+
+    config = config_from_dict({"env": "simple_spread_v3", "total_timesteps": 100})
+    calls = []
+
+    def measured(*args):
+        calls.append(args)
+        return {"random": -80.0, "scripted": -30.0}
+
+    monkeypatch.setattr(evaluation, "reference_returns", measured)
+    path = tmp_path / "references.json"
+    path.write_text(json.dumps({"env": config.env_key(), "random": -81.0, "scripted": None}))
+    assert ensure_references(config, tmp_path, {})["scripted"] == -30.0 and len(calls) == 1
+    assert json.loads(path.read_text())["scripted"] == -30.0
+    assert ensure_references(config, tmp_path, {})["scripted"] == -30.0 and len(calls) == 1  # reused now

@@ -357,14 +357,16 @@ def ensure_references(config: ExperimentConfig, experiment_dir: Path, cache: dic
     :param cache: references measured so far, by env key (shared by experiments with the same env).
     :return: ``{"env": env_key, "random": R, "scripted": S or None}``.
     """
-    from sb3_qmix.experiments.evaluation import reference_returns
+    from sb3_qmix.experiments.evaluation import reference_returns, scripted_reference
 
     key = config.env_key()
     cache_key = json.dumps(key, sort_keys=True)
     path = experiment_dir / REFERENCES_FILE
     if path.is_file():
         stored = json.loads(path.read_text())
-        if stored.get("env") == key:
+        # A file written before the env had a scripted policy is measured again, once.
+        stale = stored.get("scripted") is None and scripted_reference(config.env) is not None
+        if stored.get("env") == key and not stale:
             cache.setdefault(cache_key, stored)
             return stored
     if cache_key not in cache:

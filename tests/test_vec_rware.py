@@ -368,7 +368,6 @@ def test_expert_runs_on_the_port_unchanged_and_delivers() -> None:
         (dict(observation_type=ObservationType.IMAGE), "observation_type"),
         (dict(observation_type=ObservationType.DICT), "observation_type"),
         (dict(observation_type=ObservationType.IMAGE_DICT), "observation_type"),
-        (dict(msg_bits=2), "msg_bits"),
         (dict(layout="x.g\n..."), "layout"),
         (dict(render_mode="rgb_array"), "render"),
         (dict(max_episode_steps=20), "max_episode_steps"),
@@ -389,6 +388,16 @@ def test_uncovered_variants_are_refused_or_fall_back(kwargs: dict, match: str) -
     else:
         with pytest.raises(ValueError, match="vectorized=False"):
             VecRware(n_envs=1, **merged)
+
+
+@pytest.mark.parametrize("vectorized", [None, True])
+def test_messages_are_refused_before_any_fallback(vectorized: bool | None) -> None:
+    """msg_bits > 0 makes the actions MultiDiscrete, which neither env path can give QMIX: one error, no fallback warning."""
+    assert "msg_bits" in rware_port_problem(rware_port_kwargs("rware:rware-tiny-2ag-v2", dict(msg_bits=2)))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match="msg_bits=2 makes .*MultiDiscrete.*Fix: msg_bits=0"):
+            make_ma_vec_env("rware:rware-tiny-2ag-v2", env_kwargs=dict(msg_bits=2), vectorized=vectorized)
 
 
 def test_mean_aggregation_and_reward_names() -> None:

@@ -224,6 +224,11 @@ def _port_vec_env(
     :raises ValueError: with ``vectorized=True`` where the port cannot build ``env`` with these arguments.
     """
     port_cls, family, port_kwargs, problem = port
+    if family == "rware" and port_kwargs["msg_bits"] != 0:  # refused here, not after a fallback warning
+        raise ValueError(
+            f"{env}: msg_bits={port_kwargs['msg_bits']} makes rware's actions MultiDiscrete (a move and a "
+            "message); QMIX needs Discrete actions. Fix: msg_bits=0."
+        )
     if problem is None and (vec_env_cls is not None or vec_env_kwargs):
         problem = f"{port_cls.__name__} is its own VecEnv (vec_env_cls and vec_env_kwargs do not apply)"
     if problem is None:

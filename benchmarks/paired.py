@@ -105,7 +105,7 @@ def main() -> None:
     data = load(args.runs_dir)
     if args.baseline not in data:
         raise SystemExit(f"no finished runs of the baseline {args.baseline!r} in {args.runs_dir} (have: {sorted(data)})")
-    arms = args.arms or [name for name in data if name != args.baseline]
+    arms = [name for name in (args.arms or data) if name != args.baseline]  # the baseline's row comes first, once
     base = data[args.baseline]
     base_final = float(np.mean([run["final"] for run in base.values()]))
     # one decimal for simple_spread's returns (tens), three for returns within [0, 1] (LBF, RWARE tiny)

@@ -49,3 +49,12 @@ def test_gain_share_and_costs(tmp_path, capsys, monkeypatch):
     assert "| 200 | 0.5 |" in out, "mean expert calls and planner seconds per run"
     assert "gate05 keeps 60% of gate20's gain over plain" in out and "gate05 minus rand05: +0.300" in out
     assert np.isnan(paired.gain_share(data["plain"], data["plain"], data["plain"])[0]), "no gain to share"
+
+
+def test_baseline_named_among_the_arms_is_one_row(tmp_path, capsys, monkeypatch):
+    paired = paired_module()
+    write_runs(tmp_path, {"plain": [0.1, 0.2], "gate20": [0.9, 0.6]})
+    monkeypatch.setattr("sys.argv", ["paired.py", str(tmp_path), "--baseline", "plain", "--arms", "plain", "gate20"])
+    paired.main()
+    rows = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| plain |")]
+    assert len(rows) == 1, rows

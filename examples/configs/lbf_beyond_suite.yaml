@@ -1,6 +1,8 @@
 # Issue 20, part 5: foraging beyond the benchmark, 8 envs (VecLbf; one update per stored episode, as
 # with one env), the callback's default recipe with LbfPlanner:
 #   lbf8_qmix_expert_500k   8x8-2p-2f-coop, 500k steps (EPyMARL's QMIX reaches 0.96 at 2M)
+#   lbf8_qmix_expert_500k_gs2  the same with two gradient steps per stored episode (an ablation:
+#                           the default's one update per episode is the suspected bound)
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
@@ -13,6 +15,9 @@ experiments:
   - name: lbf8_qmix_expert_500k
     config: lbf_qmix_expert.yaml
     overrides: {total_timesteps: 500_000}
+  - name: lbf8_qmix_expert_500k_gs2
+    config: lbf_qmix_expert.yaml
+    overrides: {total_timesteps: 500_000, algorithm: {gradient_steps: 2}}
   - name: lbf15_qmix
     config: lbf_qmix.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000}

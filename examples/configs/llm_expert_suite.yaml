@@ -9,7 +9,9 @@
 #   sb3-qmix collect --mode allocate -o runs/finetune/allocations.jsonl --n-samples 2000
 #   sb3-qmix finetune runs/finetune/allocations.jsonl -o runs/finetune/gemma-lora-allocate --epochs 2 \
 #       --learning-rate 1e-3 --batch-size 8 --lora-layers 9 --dtype bfloat16 --threads 1
-# then
+# The LLM arms run on the torch backend, the faster one in CPU time on both CPUs measured
+# (docs/guide/llm.md: 433 ms against llama.cpp's 619 ms at N=3 on AVX2; bfloat16 on AMX), and the
+# one seeds 0-2 ran on. Then
 #   sb3-qmix benchmark examples/configs/llm_expert_suite.yaml --workers 2
 #   python benchmarks/paired.py runs/llm_expert_suite --baseline plain \
 #       --pairs llm_finetuned:random_control llm_finetuned:llm llm:astar llm_finetuned:astar
@@ -29,11 +31,11 @@ experiments:
     overrides:
       expert:
         planner: llm
-        planner_kwargs: {mode: allocate, decoding: joint, allocate_every: 25, progress: false}
+        planner_kwargs: {mode: allocate, decoding: joint, allocate_every: 25, progress: false, backend: torch}
   - name: llm_finetuned
     config: expert_base.yaml
     overrides:
       expert:
         planner: llm
         planner_kwargs: {mode: allocate, decoding: joint, allocate_every: 25, progress: false,
-                         adapter: runs/finetune/gemma-lora-allocate}
+                         backend: torch, adapter: runs/finetune/gemma-lora-allocate}

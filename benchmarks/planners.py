@@ -26,6 +26,7 @@ open to it) and the mean wall time of one single-env ``predict`` call::
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import platform
 import sys
@@ -34,6 +35,7 @@ from collections.abc import Callable
 from itertools import combinations
 
 import numpy as np
+import torch
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
@@ -143,8 +145,12 @@ def _blocked_moves(task: str, env: object, before: list, actions: np.ndarray) ->
     return count
 
 
-def evaluate_grid(task: str, env_id: str, planner: object, episodes: int) -> dict[str, np.ndarray | float]:
+def evaluate_grid(
+    task: str, env_id: str, planner: object, episodes: int, env_kwargs: dict | None = None
+) -> dict[str, np.ndarray | float]:
     """Play seeded episodes of RWARE or LBF with ``planner`` (``predict`` on the adapter's Dict).
+
+    :param env_kwargs: keyword arguments of the gym id (e.g. ``{"max_num_food": 5}``)
 
     :return: per-episode ``return``, ``items`` (deliveries / food collected), ``solved`` (LBF: all
         food), ``collisions``, and ``ms`` (mean milliseconds per predict call)
@@ -155,7 +161,7 @@ def evaluate_grid(task: str, env_id: str, planner: object, episodes: int) -> dic
     out = {key: np.zeros(episodes) for key in ("return", "items", "solved", "collisions")}
     plan_time, calls = 0.0, 0
     for ep in range(episodes):
-        parallel = make_gymma(env_id)
+        parallel = make_gymma(env_id, **(env_kwargs or {}))
         adapter = ParallelEnvAdapter(parallel, check_seeding=False)
         obs, _ = adapter.reset(seed=ep)
         env = parallel.env.unwrapped
@@ -194,13 +200,14 @@ def main_grid(args: argparse.Namespace) -> None:
     items = "deliveries" if args.task == "rware" else "food collected"
     print(
         f"{env_id}, {args.episodes} episodes (seeds 0..{args.episodes - 1}); "
-        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores\n"
+        f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+        f"torch CPU capability {torch.backends.cpu.get_cpu_capability()}\n"
     )
     print(f"| policy | team return (mean ± std) | {items} / episode | all food collected | collisions / episode ", end="")
     print("| predict ms |")
     print("|---|---|---|---|---|---|")
     for name, planner in (("random", RandomPlanner(seed=0)), (type(expert).__name__, expert)):
-        res = evaluate_grid(args.task, env_id, planner, args.episodes)
+        res = evaluate_grid(args.task, env_id, planner, args.episodes, json.loads(args.env_kwargs))
         solved = f"{100 * res['solved'].mean():.0f}%" if args.task == "lbf" else "-"  # type: ignore[union-attr]
         print(
             f"| {name} | {res['return'].mean():.3f} ± {res['return'].std():.3f} | {res['items'].mean():.2f} | "  # type: ignore[union-attr]
@@ -216,6 +223,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--max-cycles", type=int, default=25)
+    parser.add_argument("--env-kwargs", default="{}", help='rware / lbf: the gym id\'s keyword arguments as JSON, e.g. \'{"max_num_food": 5}\'')
     parser.add_argument("--timing-envs", type=int, default=8)
     args = parser.parse_args()
     if args.task != "simple_spread":

@@ -191,3 +191,45 @@ def test_runs_on_grid_envs_are_compared_with_their_grid_expert():
     assert scripted_reference("two_step_v0") is None
     refs = reference_returns(LBF, None, n_eval_episodes=3, seed=0)
     assert refs["scripted"] == pytest.approx(1.0) and refs["random"] < 0.5, refs
+
+
+def _allocation_key(planner: LbfPlanner, world, blocked, choice) -> tuple[int, float, float]:
+    """The allocator's objective for one agent -> food map, solved from scratch (no memo)."""
+    from scipy.optimize import linear_sum_assignment
+
+    sides = planner._sides(world, blocked)
+    starts = [world.cell(int(r), int(c)) for r, c in world.pos]
+    served, together, total = 0, 0.0, 0.0
+    for f in set(choice):
+        members = [i for i in range(len(choice)) if choice[i] == f]
+        if not sides[f]:
+            return (0, float("inf"), float("inf"))
+        cost = np.array([[min(planner.distances(world, cell, blocked)[starts[i]], 1e6) for cell in sides[f]] for i in members])
+        rows, cols = linear_sum_assignment(cost)
+        if int(world.level[[members[r] for r in rows]].sum()) >= int(world.food[f, 2]):
+            served, together = served + 1, together + float(cost[rows, cols].max())
+        total += float(cost[rows, cols].sum())
+    return (-served, together, total)
+
+
+@pytest.mark.parametrize("n_agents,n_food", [(2, 2), (3, 3), (4, 5)])
+def test_lbf_allocation_is_the_first_best_map_of_all(n_agents, n_food):
+    # the allocator solves each (food, members) group once; its pick must still be the first map,
+    # in itertools.product order, with the best (served, together, total) key of all n_food**n maps
+    import itertools
+
+    from sb3_qmix.planners.lbf import LbfWorld
+
+    rng = np.random.default_rng(n_agents)
+    planner = LbfPlanner()
+    for _ in range(8):
+        cells = rng.choice(15 * 15, n_agents + n_food, replace=False)
+        rc = np.stack(np.divmod(cells, 15), 1)
+        food = np.concatenate([rc[:n_food], rng.integers(1, 2 * n_agents, (n_food, 1))], 1)
+        world = LbfWorld(15, 15, food, rc[n_food:], rng.integers(1, 4, n_agents))
+        blocked = np.zeros(15 * 15, dtype=bool)
+        blocked[cells[:n_food]] = True
+        food_of, _, _ = planner.allocate(world, blocked)
+        keys = [_allocation_key(planner, world, blocked, c) for c in itertools.product(range(n_food), repeat=n_agents)]
+        first_best = list(itertools.product(range(n_food), repeat=n_agents))[keys.index(min(keys))]
+        assert tuple(food_of) == first_best

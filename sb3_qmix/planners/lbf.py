@@ -163,24 +163,41 @@ class LbfPlanner(GridPlanner):
         maps = [{cell: self.distances(w, cell, blocked) for cell in cells} for cells in sides]
         starts = [w.cell(int(r), int(c)) for r, c in w.pos]
 
+        # Each choice's cost is a sum over its groups, and a group's side-cell assignment depends
+        # only on (food, members): n_food * 2**n distinct groups against n_food**n choices, so the
+        # assignments are solved once per group (memoised), not once per choice (625 choices of
+        # up to 4 groups on 15x15-4p-5f, where solving them per choice was 95% of a plan).
+        costs: dict[int, np.ndarray] = {}  # per food: each agent's steps to each side cell
+        solved: dict[tuple[int, tuple[int, ...]], tuple[bool, float, float, list[int], list[int]]] = {}
+
+        def group(f: int, members: tuple[int, ...]) -> tuple[bool, float, float, list[int], list[int]]:
+            """Whether the group's levels serve food ``f``, its last and total arrival, its agents and cells."""
+            hit = solved.get((f, members))
+            if hit is None:
+                if f not in costs:
+                    costs[f] = np.array([[min(maps[f][cell][s], 1e6) for cell in sides[f]] for s in starts])
+                cost = costs[f][list(members)]
+                rows, cols = linear_sum_assignment(cost)
+                arrive = cost[rows, cols]
+                # members beyond the free side cells wait where they are
+                assigned = [members[r] for r in rows]
+                serves = int(w.level[assigned].sum()) >= int(w.food[f, 2])
+                hit = (serves, float(arrive.max()), float(arrive.sum()), assigned, [sides[f][c] for c in cols])
+                solved[(f, members)] = hit
+            return hit
+
         def groups_cost(choice: tuple[int, ...]) -> tuple[tuple[int, float, float], dict[int, tuple[list[int], list[int]]]]:
             served, together, total = 0, 0.0, 0.0
             cells_of: dict[int, tuple[list[int], list[int]]] = {}
             for f in set(choice):
-                members = [i for i in range(n) if choice[i] == f]
-                cand = sides[f]
-                if not cand:
+                if not sides[f]:
                     return (0, INF, INF), {}
-                cost = np.array([[min(maps[f][cell][starts[i]], 1e6) for cell in cand] for i in members])
-                rows, cols = linear_sum_assignment(cost)
-                arrive = cost[rows, cols]
-                assigned = [members[r] for r in rows]
-                # members beyond the free side cells wait where they are
-                cells_of[f] = (assigned, [cand[c] for c in cols])
-                if int(w.level[assigned].sum()) >= int(w.food[f, 2]):
+                serves, last, arrivals, assigned, cells = group(f, tuple(i for i in range(n) if choice[i] == f))
+                cells_of[f] = (assigned, cells)
+                if serves:
                     served += 1
-                    together += float(arrive.max())
-                total += float(arrive.sum())
+                    together += last
+                total += arrivals
             return (-served, together, total), cells_of
 
         n_food = len(w.food)

@@ -223,7 +223,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100)
     parser.add_argument("--n-agents", type=int, default=3)
     parser.add_argument("--max-cycles", type=int, default=25)
-    parser.add_argument("--env-kwargs", default="{}", help='rware / lbf: the gym id\'s keyword arguments as JSON, e.g. \'{"max_num_food": 5}\'')
+    parser.add_argument(
+        "--env-kwargs", default="{}", help="rware / lbf: the gym id's keyword arguments as JSON, e.g. '{\"max_num_food\": 5}'"
+    )
     parser.add_argument("--timing-envs", type=int, default=8)
     args = parser.parse_args()
     if args.task != "simple_spread":

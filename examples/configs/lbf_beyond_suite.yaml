@@ -3,6 +3,9 @@
 #   lbf8_qmix_expert_500k   8x8-2p-2f-coop, 500k steps (EPyMARL's QMIX reaches 0.96 at 2M)
 #   lbf8_qmix_expert_500k_gs2  the same with two gradient steps per stored episode (an ablation:
 #                           the default's one update per episode is the suspected bound)
+#   lbf8_qmix_expert_500k_rnn  the same with GRU agents (RnnPolicy): the feed-forward agents' greedy
+#                           policy loops in 7-8% of the episodes (0.92 greedy, 0.98 with 5% random
+#                           actions: benchmarks/eval_epsilon.py), as on RWARE, where memory fixed it
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
@@ -18,6 +21,9 @@ experiments:
   - name: lbf8_qmix_expert_500k_gs2
     config: lbf_qmix_expert.yaml
     overrides: {total_timesteps: 500_000, algorithm: {gradient_steps: 2}}
+  - name: lbf8_qmix_expert_500k_rnn
+    config: lbf_qmix_expert.yaml
+    overrides: {total_timesteps: 500_000, policy: RnnPolicy}
   - name: lbf15_qmix
     config: lbf_qmix.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000}

@@ -71,7 +71,7 @@ def find_episode_limit(parallel_env: Any) -> int | None:
     seen: set[int] = set()
     layer, layers = [parallel_env], []
     for _ in range(4):  # breadth-first over wrapper layers: the outermost declaration wins
-        nxt = []
+        nxt: list[Any] = []
         for obj in layer:
             if obj is None or id(obj) in seen or isinstance(obj, (int, float, str)):
                 continue

@@ -18,6 +18,7 @@ class AgentNetwork(nn.Module):
     """Base class. Subclasses set ``recurrent`` and implement :meth:`forward`."""
 
     recurrent = False
+    agent_ids: th.Tensor  # buffers, declared for type checkers (register_buffer sets them)
 
     def __init__(self, obs_dim: int, n_agents: int, n_actions: int) -> None:
         super().__init__()
@@ -215,6 +216,9 @@ class AttnAgent(AgentNetwork):
     :param n_layers: encoder layers.
     :param hidden_dim: width of the Q head.
     """
+
+    token_membership: th.Tensor
+    token_to_feature: th.Tensor
 
     def __init__(
         self,

@@ -6,6 +6,7 @@
 #   lbf8_qmix_expert_500k_rnn  the same with GRU agents (RnnPolicy): the feed-forward agents' greedy
 #                           policy loops in 7-8% of the episodes (0.92 greedy, 0.98 with 5% random
 #                           actions: benchmarks/eval_epsilon.py), as on RWARE, where memory fixed it
+#                           measured: 0.975 / 0.990 / 0.980 over seeds 0-2 (docs/results.md)
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
+from scipy.optimize import linear_sum_assignment
 from stable_baselines3.common.logger import configure
 
 from sb3_qmix import QMIX, ExpertExplorationCallback
 from sb3_qmix.envs import ParallelEnvAdapter, make_ma_vec_env
 from sb3_qmix.envs.gymma import make_gymma
 from sb3_qmix.planners import LbfPlanner, RandomPlanner, RwarePlanner, get_task
+from sb3_qmix.planners.lbf import LbfWorld
 from sb3_qmix.planners.rware import FORWARD, LEFT, NOOP, RIGHT, _first_action
 
 pytest.importorskip("rware")
@@ -195,8 +199,6 @@ def test_runs_on_grid_envs_are_compared_with_their_grid_expert():
 
 def _allocation_key(planner: LbfPlanner, world, blocked, choice) -> tuple[int, float, float]:
     """The allocator's objective for one agent -> food map, solved from scratch (no memo)."""
-    from scipy.optimize import linear_sum_assignment
-
     sides = planner._sides(world, blocked)
     starts = [world.cell(int(r), int(c)) for r, c in world.pos]
     served, together, total = 0, 0.0, 0.0
@@ -216,10 +218,6 @@ def _allocation_key(planner: LbfPlanner, world, blocked, choice) -> tuple[int, f
 def test_lbf_allocation_is_the_first_best_map_of_all(n_agents, n_food):
     # the allocator solves each (food, members) group once; its pick must still be the first map,
     # in itertools.product order, with the best (served, together, total) key of all n_food**n maps
-    import itertools
-
-    from sb3_qmix.planners.lbf import LbfWorld
-
     rng = np.random.default_rng(n_agents)
     planner = LbfPlanner()
     for _ in range(8):
@@ -230,6 +228,6 @@ def test_lbf_allocation_is_the_first_best_map_of_all(n_agents, n_food):
         blocked = np.zeros(15 * 15, dtype=bool)
         blocked[cells[:n_food]] = True
         food_of, _, _ = planner.allocate(world, blocked)
-        keys = [_allocation_key(planner, world, blocked, c) for c in itertools.product(range(n_food), repeat=n_agents)]
-        first_best = list(itertools.product(range(n_food), repeat=n_agents))[keys.index(min(keys))]
-        assert tuple(food_of) == first_best
+        maps = list(itertools.product(range(n_food), repeat=n_agents))
+        keys = [_allocation_key(planner, world, blocked, c) for c in maps]
+        assert tuple(food_of) == maps[keys.index(min(keys))]

@@ -54,3 +54,37 @@ def team_returns(planner: Any, episodes: int, n_agents: int, seed: int, rng_seed
         "per_episode": returns.round(3).tolist(),
         "seconds_per_step": round((time.perf_counter() - start) / steps, 3),
     }
+
+
+def expert_rollouts(
+    env: Any, planner: Any, steps: int, explore: float = 0.0, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``planner`` playing the vector ``env`` for ``steps`` env steps in all (split over its envs).
+
+    :param env: a vector env of ``make_ma_vec_env`` (left open).
+    :param planner: an expert with ``predict``; one with ``predict_with_ties`` also gives its ties.
+    :param explore: each agent's played action is a uniformly random one with this probability,
+        so states off the expert's path are in the data too (the labels stay the expert's).
+    :return: observations ``(steps, n_agents, obs_dim)``, the expert's actions ``(steps, n_agents)``
+        and its ties ``(steps, n_agents, n_actions)`` bool (``None`` for a planner without them).
+    """
+    rng = np.random.default_rng(seed)
+    obs = env.reset()
+    observations, actions, ties = [], [], []
+    for _ in range(-(-steps // env.num_envs)):
+        if hasattr(planner, "predict_with_ties"):
+            act, tie = planner.predict_with_ties(obs)
+            ties.append(tie)
+        else:
+            act, _ = planner.predict(obs)
+        act = np.asarray(act, dtype=np.int64)
+        observations.append(obs["obs"].copy())
+        actions.append(act)
+        n_actions = obs["action_mask"].shape[-1]
+        played = np.where(rng.random(act.shape) < explore, rng.integers(0, n_actions, act.shape), act)
+        obs, _, _, _ = env.step(played)
+    return (
+        np.concatenate(observations)[:steps],
+        np.concatenate(actions)[:steps],
+        np.concatenate(ties)[:steps] if ties else None,
+    )

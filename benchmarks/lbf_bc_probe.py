@@ -5,12 +5,17 @@
 
 The expert arm's DQfD margin loss only teaches what the agent network can fit. This rolls out
 ``LbfPlanner`` on 8 ``VecLbf`` envs (each agent's action replaced by a random one with
-probability ``--explore``, so off-expert states are in the data too), then trains an MLP of the
-agent network's shape (two hidden layers, the agent's observation plus a one-hot agent id) by
-cross-entropy on 80% of the agent-steps and reports the share of the other 20% where its argmax
-is the expert's action. ``--egocentric`` also tries the observation with every (row, col) made
-relative to the agent's own cell. The accuracy counts the expert's exact move: where two moves
-are equally short the expert's tie-break decides, so 100% is not the ceiling.
+probability ``--explore``, so off-expert states are in the data too), then trains QMIX's
+feed-forward agent network (``MlpAgent``: two hidden layers over the observation plus a one-hot
+agent id) on 80% of the agent-steps and scores its argmax on the other 20%:
+
+- ``exact``: the share that is the expert's own move;
+- ``tied``: the share that is one of its ties, the moves as good as the planned one
+  (:meth:`LbfPlanner.predict_with_ties <sb3_qmix.planners.grid.GridPlanner.predict_with_ties>`).
+
+Two losses: cross-entropy on the expert's move (what the margin on one label teaches) and on the
+set of its ties (``-log`` of their summed probability: what a margin over the ties teaches).
+``--egocentric`` also tries the observation with every (row, col) made relative to the agent's cell.
 """
 
 from __future__ import annotations
@@ -20,23 +25,11 @@ import json
 
 import numpy as np
 import torch as th
+from common import expert_rollouts
 
 from sb3_qmix.envs import make_ma_vec_env
 from sb3_qmix.planners import LbfPlanner
-
-
-def expert_data(env_id: str, env_kwargs: dict, steps: int, explore: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """:return: observations ``(S, N, obs_dim)`` and the expert's actions ``(S, N)``, ``S = 8 * steps``"""
-    env = make_ma_vec_env(env_id, n_envs=8, seed=seed, env_kwargs=env_kwargs)
-    planner, rng = LbfPlanner(env), np.random.default_rng(seed)
-    obs, xs, ys = env.reset(), [], []
-    for _ in range(steps):
-        actions, _ = planner.predict(obs)
-        xs.append(obs["obs"].reshape(-1, *obs["obs"].shape[-2:]).copy())
-        ys.append(actions.reshape(xs[-1].shape[:2]).copy())
-        played = np.where(rng.random(actions.shape) < explore, rng.integers(0, 6, actions.shape), actions)
-        obs, *_ = env.step(played)
-    return np.concatenate(xs), np.concatenate(ys)
+from sb3_qmix.qmix.agents import MlpAgent
 
 
 def egocentric(obs: np.ndarray, n_food: int) -> np.ndarray:
@@ -47,26 +40,37 @@ def egocentric(obs: np.ndarray, n_food: int) -> np.ndarray:
     return np.concatenate([(triples[..., :2] - own) * present, triples[..., 2:3], present], -1).reshape(*obs.shape[:2], -1)
 
 
-def held_out_accuracy(features: np.ndarray, actions: np.ndarray, width: int, updates: int, seed: int) -> float:
-    """Train the MLP on 80% of the agent-steps; :return: its accuracy on the rest."""
-    S, N, _ = features.shape
-    x = th.tensor(np.concatenate([features, np.broadcast_to(np.eye(N), (S, N, N))], -1).reshape(S * N, -1), dtype=th.float32)
-    y = th.tensor(actions.reshape(-1), dtype=th.long)
-    perm = th.randperm(S * N, generator=th.Generator().manual_seed(seed))
-    train, test = perm[: int(0.8 * S * N)], perm[int(0.8 * S * N) :]
+def held_out_accuracy(
+    features: np.ndarray, actions: np.ndarray, ties: np.ndarray, width: int, updates: int, seed: int, loss: str
+) -> tuple[float, float]:
+    """Train ``MlpAgent`` on 80% of the agent-steps with ``loss`` (``"exact"`` or ``"tied"``).
+
+    :return: held-out accuracy on the expert's move and on its ties
+    """
+    S, N, obs_dim = features.shape
+    n_actions = ties.shape[-1]
+    x, y, good = th.tensor(features, dtype=th.float32), th.tensor(actions), th.tensor(ties)
+    perm = th.randperm(S, generator=th.Generator().manual_seed(seed))
+    train, test = perm[: int(0.8 * S)], perm[int(0.8 * S) :]
     th.manual_seed(seed)
-    net = th.nn.Sequential(
-        th.nn.Linear(x.shape[1], width), th.nn.ReLU(), th.nn.Linear(width, width), th.nn.ReLU(), th.nn.Linear(width, 6)
-    )
+    net = MlpAgent(obs_dim, N, n_actions, hidden_dim=width)
     optimizer = th.optim.Adam(net.parameters(), lr=1e-3)
     for _ in range(updates):
-        batch = train[th.randint(len(train), (256,))]
-        loss = th.nn.functional.cross_entropy(net(x[batch]), y[batch])
+        batch = train[th.randint(len(train), (256 // N,))]
+        logits = net(x[batch])[0]  # (b, N, A)
+        if loss == "exact":
+            value = th.nn.functional.cross_entropy(logits.reshape(-1, n_actions), y[batch].reshape(-1))
+        else:
+            log_p = logits.log_softmax(-1)
+            value = -th.logsumexp(log_p.masked_fill(~good[batch], -th.inf), -1).mean()
         optimizer.zero_grad()
-        loss.backward()
+        value.backward()
         optimizer.step()
     with th.no_grad():
-        return float((net(x[test]).argmax(-1) == y[test]).float().mean())
+        chosen = net(x[test])[0].argmax(-1)  # (b, N)
+        exact = float((chosen == y[test]).float().mean())
+        tied = float(good[test].gather(-1, chosen.unsqueeze(-1)).float().mean())
+    return exact, tied
 
 
 def main() -> None:
@@ -77,20 +81,29 @@ def main() -> None:
     parser.add_argument("--explore", type=float, default=0.1)
     parser.add_argument("--widths", type=int, nargs="+", default=[64, 256], help="hidden widths (QMIX's agent: 64)")
     parser.add_argument("--updates", type=int, default=4000, help="Adam updates of 256 agent-steps")
+    parser.add_argument("--losses", nargs="+", default=["exact", "tied"], choices=["exact", "tied"])
     parser.add_argument("--egocentric", action="store_true")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     th.set_num_threads(1)
     env_kwargs = json.loads(args.env_kwargs)
-    obs, actions = expert_data(args.env, env_kwargs, args.steps, args.explore, args.seed)
+    env = make_ma_vec_env(args.env, n_envs=8, seed=args.seed, env_kwargs=env_kwargs)
+    obs, actions, ties = expert_rollouts(env, LbfPlanner(env), 8 * args.steps, args.explore, args.seed)
+    env.close()
     n_food = (obs.shape[-1] // 3) - obs.shape[1]
     print(f"{args.env} {env_kwargs}: {actions.size} agent-steps; torch CPU capability {th.backends.cpu.get_cpu_capability()}")
     print(f"expert action shares: {np.round(np.bincount(actions.reshape(-1), minlength=6) / actions.size, 3).tolist()}")
+    print(f"agent-steps with a tie: {(ties.sum(-1) > 1).mean():.3f}; mean tied moves {ties.sum(-1).mean():.2f}")
     variants = [("raw", obs)] + ([("egocentric", egocentric(obs, n_food))] if args.egocentric else [])
     for name, features in variants:
         for width in args.widths:
-            acc = held_out_accuracy(features, actions, width, args.updates, args.seed)
-            print(f"{name} observation, MLP {width}: held-out accuracy {acc:.3f} after {args.updates} updates", flush=True)
+            for loss in args.losses:
+                exact, tied = held_out_accuracy(features, actions, ties, width, args.updates, args.seed, loss)
+                print(
+                    f"{name} observation, MlpAgent {width}, {loss} loss: held-out accuracy {exact:.3f} on the expert's "
+                    f"move, {tied:.3f} on its ties, after {args.updates} updates",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

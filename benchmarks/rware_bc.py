@@ -24,6 +24,8 @@ import torch as th
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from common import expert_rollouts  # noqa: E402
+
 from sb3_qmix import QMIX  # noqa: E402
 from sb3_qmix.envs import make_ma_vec_env  # noqa: E402
 from sb3_qmix.experiments.evaluation import mean_return  # noqa: E402
@@ -33,16 +35,9 @@ from sb3_qmix.planners import RwarePlanner  # noqa: E402
 def collect(env_id: str, steps: int, n_envs: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """:return: observations ``(S, n_agents, obs_dim)`` and the expert's actions ``(S, n_agents)``."""
     env = make_ma_vec_env(env_id, n_envs=n_envs, seed=seed)
-    planner = RwarePlanner()
-    obs = env.reset()
-    observations, actions = [], []
-    for _ in range(-(-steps // n_envs)):
-        act, _ = planner.predict(obs)
-        observations.append(obs["obs"].copy())
-        actions.append(np.asarray(act, dtype=np.int64))
-        obs, _, _, _ = env.step(act)
+    obs, actions, _ = expert_rollouts(env, RwarePlanner(), steps)
     env.close()
-    return np.concatenate(observations)[:steps], np.concatenate(actions)[:steps]
+    return obs, actions
 
 
 def main() -> None:

@@ -10,6 +10,9 @@
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 #   lbf15_qmix_expert_rnn_pilot  GRU agents, 300k steps: does memory help here too? (a look, one seed)
+#   lbf15_qmix_rnn          plain QMIX with GRU agents (EPyMARL's QMIX is recurrent), 1M steps
+#   lbf15_qmix_expert_rnn_ties  GRU agents + the expert, its margin over the set of equally good
+#                           moves (label_ties: the planner's ties, not the one its tie-break picked)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
 # Foraging-15x15-4p-4f-v3 with max_num_food 5.
 #   sb3-qmix benchmark examples/configs/lbf_beyond_suite.yaml --workers 2
@@ -29,6 +32,10 @@ experiments:
   - name: lbf15_qmix
     config: lbf_qmix.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000}
+  - name: lbf15_qmix_rnn
+    config: lbf_qmix.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000,
+                policy: RnnPolicy}
   - name: lbf15_qmix_expert_rnn_pilot
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 300_000,
@@ -36,3 +43,7 @@ experiments:
   - name: lbf15_qmix_expert
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000}
+  - name: lbf15_qmix_expert_rnn_ties
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000,
+                policy: RnnPolicy, expert: {label_ties: true}}

@@ -29,6 +29,7 @@ class EpisodeBatch(NamedTuple):
     labels: th.Tensor  # (B, T, n_agents) int64 the expert's joint action where known (acted or advised), else -1
     indices: np.ndarray  # (B,) buffer slots sampled
     bootstrap: th.Tensor | None = None  # (B, K) per-episode weights of K ensemble members (None: no ensemble)
+    ties: th.Tensor | None = None  # (B, T, n_agents, n_actions) bool actions as good as the label (none: all False)
 
 
 class EpisodeReplayBuffer(ReplayBuffer):
@@ -118,6 +119,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.terminated = np.zeros((E, L), dtype=np.float32)
         self.expert = np.zeros((E, L), dtype=np.float32)
         self.labels = np.full((E, L, n_agents), -1, dtype=np.int64)
+        self.ties = np.zeros((E, L, n_agents, n_actions), dtype=bool)  # the expert's equally good actions, if it told
         self.lengths = np.zeros(E, dtype=np.int64)  # steps written per slot (burn-in included)
         self.burn = np.zeros(E, dtype=np.int64)  # leading burn-in steps per slot (not learnt from)
         self.expert_steps = np.zeros(E, dtype=np.int64)  # expert-chosen steps per slot (burn-in excluded)
@@ -138,9 +140,11 @@ class EpisodeReplayBuffer(ReplayBuffer):
         #: can count the sequences stored between two of its rollouts (QMIX's updates follow it)
         self.n_sequences_stored = 0
         # Set by the expert hook before `add`: which envs' actions came from an expert, and the expert's
-        # advice (its joint action, -1 where none) for envs the agents acted in.
+        # advice (its joint action, -1 where none) for envs the agents acted in, and the actions it rates as
+        # good as its own ((n_envs, n_agents, n_actions) bool, all False where it did not say).
         self.pending_expert: np.ndarray | None = None
         self.pending_labels: np.ndarray | None = None
+        self.pending_ties: np.ndarray | None = None
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         # Buffers pickled by earlier versions: derive what they did not store.
@@ -153,6 +157,9 @@ class EpisodeReplayBuffer(ReplayBuffer):
         if "labels" not in state:
             self.labels = np.where(self.expert[..., None] > 0, self.actions, -1)
             self.pending_labels = None
+        if "ties" not in state:
+            self.ties = np.zeros((*self.labels.shape, self.action_mask.shape[-1]), dtype=bool)
+            self.pending_ties = None
         if "expert_steps" not in state:
             self.expert_steps = self.expert.sum(axis=1).astype(np.int64)
             self.burn = np.zeros(self.n_episodes, dtype=np.int64)
@@ -178,7 +185,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
 
     def discard_pending(self) -> None:
         """Forget the expert flags and advice set for a step that will not be stored (the envs reset)."""
-        self.pending_expert, self.pending_labels = None, None
+        self.pending_expert, self.pending_labels, self.pending_ties = None, None, None
 
     # ----------------------------------------------------------------- writing
     def _advance(self) -> int:
@@ -243,6 +250,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         expert = np.asarray(expert, dtype=bool).reshape(self.n_envs)
         labels = getattr(self, "pending_labels", None)
         labels = np.full(action.shape, -1, dtype=np.int64) if labels is None else np.asarray(labels, dtype=np.int64)
+        ties = getattr(self, "pending_ties", None)
         self.discard_pending()
         done = np.asarray(done, dtype=bool).reshape(self.n_envs)
         for env in np.flatnonzero(self._slot < 0):
@@ -260,6 +268,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.terminated[slots, t] = done & ~timeout
         self.expert[slots, t] = expert
         self.labels[slots, t] = np.where(expert[:, None], action, labels)  # an expert's own action is its label
+        self.ties[slots, t] = False if ties is None else ties
         np.add.at(self.expert_steps, slots, expert.astype(np.int64))
         self._write_obs(slots, t + 1, next_obs, np.arange(self.n_envs))
         self._step = t + 1
@@ -282,7 +291,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         b = min(self.burn_in, end)
         if b:
             steps = slice(end - b, end)
-            for name in ("obs", "state", "action_mask", "actions", "rewards", "terminated", "expert", "labels"):
+            for name in ("obs", "state", "action_mask", "actions", "rewards", "terminated", "expert", "labels", "ties"):
                 getattr(self, name)[new, :b] = getattr(self, name)[previous, steps]
             self.burn[new] = self.lengths[new] = self._step[env] = b
         self._write_obs(np.array([new]), np.array([b]), next_obs, np.array([env]))
@@ -369,6 +378,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             labels=th.as_tensor(self.labels[batch_inds, :T], device=self.device),
             indices=batch_inds,
             bootstrap=to(self.bootstrap[batch_inds]) if getattr(self, "bootstrap", None) is not None else None,
+            ties=th.as_tensor(self.ties[batch_inds, :T], device=self.device),
         )
 
     def reset(self) -> None:

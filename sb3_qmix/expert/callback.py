@@ -143,6 +143,10 @@ class ExpertExplorationCallback(BaseCallback):
         (see :meth:`on_expert_step`), e.g. to build a fine-tuning dataset.
     :param seed: seed of the callback's draws (schedule, warm-up, jump start; ``None``: the model's seed).
     :param verbose: 1 prints a summary when training ends.
+    :param label_ties: ask the planner for its ties too (``predict_with_ties``: the grid planners'
+        moves as short as the planned one) and store them with the step's label, so the margin
+        loss teaches the set of equally good actions instead of the one its tie-break picked
+        (:func:`~sb3_qmix.qmix.margin.large_margin_loss`).
     :param expert_margin: deprecated name of ``margin_loss_weight``.
     :param expert_margin_gap: deprecated name of ``margin``.
     :param expert_margin_decay: deprecated name of ``margin_loss_decay``.
@@ -190,6 +194,7 @@ class ExpertExplorationCallback(BaseCallback):
         recorder: Recorder | None = None,
         seed: int | None = None,
         verbose: int = 0,
+        label_ties: bool = False,
         expert_margin: Any = UNSET,
         expert_margin_gap: Any = UNSET,
         expert_margin_decay: Any = UNSET,
@@ -205,7 +210,8 @@ class ExpertExplorationCallback(BaseCallback):
         self.gate_signal = gate_signal
         self._saved_signal = "ensemble_std"
         check_fraction("advice_fraction", advice_fraction)
-        self.caller = PlannerCaller(planner, planner_timeout)
+        self.caller = PlannerCaller(planner, planner_timeout, ties=label_ties)
+        self.label_ties = bool(label_ties)
         self.gate = UncertaintyGate(uncertainty_threshold, target_query_rate, int(plan_horizon), window, adapt_rate)
         self.budget = QueryBudget(max_query_fraction, max_queries, max_planner_seconds)
         self.schedule = HandOverSchedule(warmup_steps, warmup_expert_fraction, jump_start_steps, jump_start_fraction)
@@ -438,10 +444,15 @@ class ExpertExplorationCallback(BaseCallback):
         else:
             self.n_jump_start_queries += forced.size
         self.n_advice += advised.size
-        expert_actions, ok = self.caller.ask(obs, np.concatenate([chosen, advised]))  # (k, n_agents), (k,)
+        asked = np.concatenate([chosen, advised])
+        expert_actions, ok, ties = self.caller.ask(obs, asked)  # (k, n_agents), (k,), (k, n_agents, n_actions)
         if advised.size:  # advice only labels the step: the agents' actions are executed
             k = chosen.size
             model.replay_buffer.pending_labels = advice_labels(actions.shape, advised, expert_actions[k:], ok[k:])
+        if ties is not None:  # (all False on failed rows, where the label is not the expert's)
+            pending_ties = np.zeros((*actions.shape, ties.shape[-1]), dtype=bool)
+            pending_ties[asked] = ties
+            model.replay_buffer.pending_ties = pending_ties
         expert_actions, ok = expert_actions[: chosen.size], ok[: chosen.size]
         good = chosen[ok]
         executed[good] = expert_actions[ok]

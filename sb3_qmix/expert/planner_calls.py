@@ -35,14 +35,23 @@ class PlannerCaller:
 
     :param planner: an object with ``predict(observation) -> (actions, state)``, or a callable ``observation -> actions``.
     :param timeout: seconds a call may take (``None``: no limit, no thread).
+    :param ties: call ``planner.predict_with_ties(observation) -> (actions, ties)`` instead, which also
+        tells the actions as good as each planned one (the grid planners'
+        :meth:`~sb3_qmix.planners.grid.GridPlanner.predict_with_ties`).
     """
 
-    def __init__(self, planner: Any, timeout: float | None = None) -> None:
+    def __init__(self, planner: Any, timeout: float | None = None, ties: bool = False) -> None:
         if not (hasattr(planner, "predict") or callable(planner)):
             raise TypeError(
                 f"planner must have predict(observation) or be callable, got {type(planner).__name__}. "
                 "Fix: pass e.g. sb3_qmix.planners.AStarPlanner()."
             )
+        if ties and not hasattr(planner, "predict_with_ties"):
+            raise TypeError(
+                f"label_ties=True needs a planner with predict_with_ties(observation), and {type(planner).__name__} "
+                "has none. Fix: use a grid planner (LbfPlanner, RwarePlanner), or label_ties=False."
+            )
+        self.ties = bool(ties)
         if timeout is not None and timeout <= 0:
             raise ValueError(f"planner_timeout must be > 0 seconds or None, got {timeout}.")
         self.planner = planner
@@ -87,15 +96,21 @@ class PlannerCaller:
         except concurrent.futures.TimeoutError:
             raise TimeoutError(f"no answer within planner_timeout={self.timeout} s") from None
 
-    def ask(self, obs: dict[str, np.ndarray], envs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def ask(self, obs: dict[str, np.ndarray], envs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
         """Ask once for ``envs`` of the batch observation ``obs``.
 
-        :return: ``(len(envs), n_agents)`` int64 actions and ``(len(envs),)`` which of them are valid.
+        :return: ``(len(envs), n_agents)`` int64 actions, ``(len(envs),)`` which of them are valid,
+            and with ``ties`` the ``(len(envs), n_agents, n_actions)`` bool actions as good as each
+            (all False on invalid rows; ``None`` without ``ties``).
         """
-        n_agents = np.asarray(obs["action_mask"]).shape[1]
-        shape = (envs.size, n_agents)
-        fail = np.zeros(shape, dtype=np.int64), np.zeros(envs.size, dtype=bool)
-        fn = self.planner.predict if hasattr(self.planner, "predict") else self.planner
+        mask = np.asarray(obs["action_mask"])
+        shape = (envs.size, mask.shape[1])
+        no_ties = np.zeros((*shape, mask.shape[2]), dtype=bool) if self.ties else None
+        fail = np.zeros(shape, dtype=np.int64), np.zeros(envs.size, dtype=bool), no_ties
+        if self.ties:
+            fn = self.planner.predict_with_ties
+        else:
+            fn = self.planner.predict if hasattr(self.planner, "predict") else self.planner
         batch = {key: value[envs] for key, value in obs.items()}
         start = time.perf_counter()
         try:
@@ -105,6 +120,17 @@ class PlannerCaller:
             return fail
         finally:
             self.seconds += time.perf_counter() - start
+        ties = None
+        if no_ties is not None:
+            try:
+                out, ties = out
+                ties = np.asarray(ties)
+                if ties.shape != no_ties.shape:
+                    raise ValueError(f"ties of shape {ties.shape}, expected {no_ties.shape}")
+            except (TypeError, ValueError) as exc:  # not an (actions, ties) pair of the right shapes
+                self.fail(envs.size, f"predict_with_ties returned no usable (actions, ties): {exc}")
+                return fail
+            ties = ties.astype(bool)
         out = out[0] if isinstance(out, tuple) else out
         try:
             arr = np.asarray(out)
@@ -122,4 +148,6 @@ class PlannerCaller:
             bad = int(np.flatnonzero(~ok)[0])
             reason = f"action {ints[bad].tolist()} for env {int(envs[bad])} is not available under its action mask"
             self.fail(int((~ok).sum()), reason)
-        return ints, ok
+        if ties is not None:
+            ties[~ok] = False
+        return ints, ok, ties

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import heapq
 from abc import abstractmethod
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -90,6 +90,26 @@ class GridPlanner(BasePlanner):
     def _plan(self, obs: np.ndarray, action_mask: np.ndarray) -> np.ndarray:
         """Plan each env from its global state (``obs`` holds the states, ``(n_envs, state_dim)``)."""
         return np.stack([self.plan_env(obs[e], action_mask[e])[0] for e in range(obs.shape[0])])
+
+    def predict_with_ties(self, observation: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Joint actions and, per agent, the actions as good as the planned one (its tie-break's other choices).
+
+        A planner that knows its ties returns them as ``"ties"`` in :meth:`plan_env`'s dict; the
+        others tie nothing (the planned action alone).
+
+        :param observation: the adapter's Dict observation, batched over envs
+        :return: actions ``(n_envs, n_agents)`` int64 and ties ``(n_envs, n_agents, n_actions)``
+            bool, the planned action included
+        """
+        data, mask, batched = self._batch(observation)
+        if not batched:
+            raise ValueError("predict_with_ties takes a batched observation (a leading n_envs axis).")
+        plans = [self.plan_env(data[e], mask[e]) for e in range(data.shape[0])]
+        actions = np.stack([a for a, _ in plans]).astype(np.int64)
+        ties = np.zeros(mask.shape, dtype=bool)
+        for e, (planned, info) in enumerate(plans):
+            ties[e] = info["ties"] if "ties" in info else np.eye(mask.shape[-1], dtype=bool)[planned]
+        return actions, ties
 
     @abstractmethod
     def plan_env(self, state: np.ndarray, action_mask: np.ndarray) -> tuple[np.ndarray, dict[str, Any]]:

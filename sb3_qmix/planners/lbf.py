@@ -279,7 +279,43 @@ class LbfPlanner(GridPlanner):
         paths = best[1]
         for i in range(n):
             actions[i] = LOAD if i in loading else _move(w, paths[i])
-        return actions, {"food": food_of, "targets": target, "paths": paths, "failed": best[0]}
+        ties = self._ties(w, actions, starts, target, heur, blocked, action_mask)
+        return actions, {"food": food_of, "targets": target, "paths": paths, "failed": best[0], "ties": ties}
+
+    def _ties(
+        self, w: LbfWorld, actions: np.ndarray, starts: list[int], target: list[int], heur: list, blocked: np.ndarray,
+        action_mask: np.ndarray,
+    ) -> np.ndarray:  # fmt: skip
+        """The moves as good as each agent's planned one: ``(n_agents, 6)`` bool, the planned action included.
+
+        Where the planned move shortens the agent's path to its target cell by one step, every
+        other available move that does so too, into a cell no agent stands in now, is as good: the
+        search's tie-break picked one of them. An agent waiting on its cell next to its item for the
+        rest of its group may load as well: loading short of the item's level changes nothing.
+        Other waits, detours and loading have no ties.
+        """
+        n = len(actions)
+        ties = np.zeros((n, len(LBF_ACTIONS.names)), dtype=bool)
+        ties[np.arange(n), actions] = True
+        occupied = set(starts)
+        for i in range(n):
+            if starts[i] == target[i]:
+                if int(actions[i]) == NONE and heur[i] is not None and action_mask[i, LOAD]:
+                    ties[i, LOAD] = True  # (heur: it has an item; its target cell is next to it)
+                continue
+            if int(actions[i]) not in MOVES:
+                continue
+            h = heur[i] if heur[i] is not None else self.distances(w, target[i], blocked)
+            r, c = divmod(starts[i], w.n_cols)
+            steps_left = h[starts[i]] - 1
+            for move, (dr, dc) in MOVES.items():
+                nr, nc = r + dr, c + dc
+                if not (0 <= nr < w.n_rows and 0 <= nc < w.n_cols) or not action_mask[i, move]:
+                    continue
+                cell = nr * w.n_cols + nc
+                if not blocked[cell] and cell not in occupied and h[cell] == steps_left:
+                    ties[i, move] = True
+        return ties
 
     def _search(
         self, w: LbfWorld, start: int, goal: int, h: list[float], blocked: np.ndarray, res: Reservations,

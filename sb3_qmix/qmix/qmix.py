@@ -655,7 +655,7 @@ class QMIX(OffPolicyAlgorithm):
                 # Steps with the expert's joint action: those it played and those it advised on.
                 labelled = (batch.labels >= 0).all(dim=-1).float() * batch.filled  # (B, T)
                 labels = batch.labels.clamp(min=0)
-                margin_loss = self._margin_loss(q[:, :-1], labels, batch.action_mask[:, :-1], labelled)
+                margin_loss = self._margin_loss(q[:, :-1], labels, batch.action_mask[:, :-1], labelled, batch.ties)
                 loss = loss + self.margin_loss_weight * margin_loss
                 margin_losses.append(margin_loss.item())
             policy.optimizer.zero_grad()
@@ -689,9 +689,11 @@ class QMIX(OffPolicyAlgorithm):
             self.ensemble, batch, q_taken, q_next, features, target_features, returns, self.max_grad_norm
         )
 
-    def _margin_loss(self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor) -> th.Tensor:
+    def _margin_loss(
+        self, q: th.Tensor, actions: th.Tensor, mask: th.Tensor, weights: th.Tensor, ties: th.Tensor | None = None
+    ) -> th.Tensor:
         """DQfD's large-margin loss with this model's margin (:func:`~sb3_qmix.qmix.margin.large_margin_loss`)."""
-        return large_margin_loss(q, actions, mask, weights, self.margin)
+        return large_margin_loss(q, actions, mask, weights, self.margin, ties)
 
     def _td_targets(self, rewards: th.Tensor, terminated: th.Tensor, filled: th.Tensor, q_next: th.Tensor) -> th.Tensor:
         """One-step (``td_lambda=0``) or TD(lambda) targets over ``(B, T)`` episodes.

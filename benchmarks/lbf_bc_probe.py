@@ -16,6 +16,8 @@ agent id) on 80% of the agent-steps and scores its argmax on the other 20%:
 Two losses: cross-entropy on the expert's move (what the margin on one label teaches) and on the
 set of its ties (``-log`` of their summed probability: what a margin over the ties teaches).
 ``--egocentric`` also tries the observation with every (row, col) made relative to the agent's cell.
+``--eval-episodes K`` also plays each raw-observation clone greedily on lbforaging itself (seeds
+from 10,000, as the runner's final evaluation): the return pure imitation reaches.
 """
 
 from __future__ import annotations
@@ -27,9 +29,11 @@ import numpy as np
 import torch as th
 from common import expert_rollouts
 
+from sb3_qmix import QMIX
 from sb3_qmix.envs import make_ma_vec_env
+from sb3_qmix.experiments.evaluation import mean_return
 from sb3_qmix.planners import LbfPlanner
-from sb3_qmix.qmix.agents import MlpAgent
+from sb3_qmix.qmix.agents import AgentNetwork, MlpAgent
 
 
 def egocentric(obs: np.ndarray, n_food: int) -> np.ndarray:
@@ -41,19 +45,17 @@ def egocentric(obs: np.ndarray, n_food: int) -> np.ndarray:
 
 
 def held_out_accuracy(
-    features: np.ndarray, actions: np.ndarray, ties: np.ndarray, width: int, updates: int, seed: int, loss: str
+    net: AgentNetwork, features: np.ndarray, actions: np.ndarray, ties: np.ndarray, updates: int, seed: int, loss: str
 ) -> tuple[float, float]:
-    """Train ``MlpAgent`` on 80% of the agent-steps with ``loss`` (``"exact"`` or ``"tied"``).
+    """Train the agent network ``net`` on 80% of the agent-steps with ``loss`` (``"exact"`` or ``"tied"``).
 
     :return: held-out accuracy on the expert's move and on its ties
     """
-    S, N, obs_dim = features.shape
+    S, N = features.shape[:2]
     n_actions = ties.shape[-1]
     x, y, good = th.tensor(features, dtype=th.float32), th.tensor(actions), th.tensor(ties)
     perm = th.randperm(S, generator=th.Generator().manual_seed(seed))
     train, test = perm[: int(0.8 * S)], perm[int(0.8 * S) :]
-    th.manual_seed(seed)
-    net = MlpAgent(obs_dim, N, n_actions, hidden_dim=width)
     optimizer = th.optim.Adam(net.parameters(), lr=1e-3)
     for _ in range(updates):
         batch = train[th.randint(len(train), (256 // N,))]
@@ -83,6 +85,7 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=4000, help="Adam updates of 256 agent-steps")
     parser.add_argument("--losses", nargs="+", default=["exact", "tied"], choices=["exact", "tied"])
     parser.add_argument("--egocentric", action="store_true")
+    parser.add_argument("--eval-episodes", type=int, default=0, help="greedy episodes of each raw clone (0: none)")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     th.set_num_threads(1)
@@ -95,15 +98,31 @@ def main() -> None:
     print(f"expert action shares: {np.round(np.bincount(actions.reshape(-1), minlength=6) / actions.size, 3).tolist()}")
     print(f"agent-steps with a tie: {(ties.sum(-1) > 1).mean():.3f}; mean tied moves {ties.sum(-1).mean():.2f}")
     variants = [("raw", obs)] + ([("egocentric", egocentric(obs, n_food))] if args.egocentric else [])
+    eval_env = make_ma_vec_env(args.env, n_envs=1, seed=10_000, env_kwargs=env_kwargs, vectorized=False)
     for name, features in variants:
         for width in args.widths:
             for loss in args.losses:
-                exact, tied = held_out_accuracy(features, actions, ties, width, args.updates, args.seed, loss)
+                th.manual_seed(args.seed)
+                # QMIX's own agent network (feed-forward, this width), so the clone can play as a QMIX model
+                model = QMIX("MlpPolicy", eval_env, seed=args.seed, policy_kwargs=dict(hidden_dim=width))
+                net = model.policy.agent_net
+                if name != "raw":
+                    net = MlpAgent(features.shape[-1], features.shape[1], ties.shape[-1], hidden_dim=width)
+                exact, tied = held_out_accuracy(net, features, actions, ties, args.updates, args.seed, loss)
+                played = ""
+                if args.eval_episodes and name == "raw":
+                    model.policy.set_training_mode(False)
+                    mean, std = mean_return(model, eval_env, args.eval_episodes)
+                    played = f"; greedy return {mean:.3f} +- {std:.3f} over {args.eval_episodes} episodes"
                 print(
                     f"{name} observation, MlpAgent {width}, {loss} loss: held-out accuracy {exact:.3f} on the expert's "
-                    f"move, {tied:.3f} on its ties, after {args.updates} updates",
+                    f"move, {tied:.3f} on its ties, after {args.updates} updates{played}",
                     flush=True,
                 )
+    if args.eval_episodes:
+        mean, std = mean_return(LbfPlanner(eval_env), eval_env, args.eval_episodes)
+        print(f"the expert itself: {mean:.3f} +- {std:.3f} over {args.eval_episodes} episodes")
+    eval_env.close()
 
 
 if __name__ == "__main__":

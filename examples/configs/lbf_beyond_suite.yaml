@@ -13,6 +13,8 @@
 #   lbf15_qmix_rnn          plain QMIX with GRU agents (EPyMARL's QMIX is recurrent), 1M steps
 #   lbf15_qmix_expert_rnn_ties  GRU agents + the expert, its margin over the set of equally good
 #                           moves (label_ties: the planner's ties, not the one its tie-break picked)
+#   lbf15_qmix_expert_rnn_ties_gs2_500k  the same with two updates per stored episode, 500k steps
+#                           (an ablation: does learning speed bound the ties arm's steady climb?)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
 # Foraging-15x15-4p-4f-v3 with max_num_food 5.
 #   sb3-qmix benchmark examples/configs/lbf_beyond_suite.yaml --workers 2
@@ -47,3 +49,7 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000,
                 policy: RnnPolicy, expert: {label_ties: true}}
+  - name: lbf15_qmix_expert_rnn_ties_gs2_500k
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
+                policy: RnnPolicy, expert: {label_ties: true}, algorithm: {gradient_steps: 2}}

@@ -15,6 +15,8 @@
 #                           moves (label_ties: the planner's ties, not the one its tie-break picked)
 #   lbf15_qmix_expert_rnn_ties_gs2_500k  the same with two updates per stored episode, 500k steps
 #                           (an ablation: does learning speed bound the ties arm's steady climb?)
+#   lbf15_qmix_expert_rnn128_ties_500k  the ties arm with 128-unit GRU agents, 500k steps (an ablation:
+#                           does capacity bound it? cloning the expert at 256 units fits 84% against 77%)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
 # Foraging-15x15-4p-4f-v3 with max_num_food 5.
 #   sb3-qmix benchmark examples/configs/lbf_beyond_suite.yaml --workers 2
@@ -53,3 +55,7 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
                 policy: RnnPolicy, expert: {label_ties: true}, algorithm: {gradient_steps: 2}}
+  - name: lbf15_qmix_expert_rnn128_ties_500k
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
+                policy: RnnPolicy, policy_kwargs: {hidden_dim: 128}, expert: {label_ties: true}}

@@ -15,6 +15,10 @@
 #                           moves (label_ties: the planner's ties, not the one its tie-break picked)
 #   lbf15_qmix_expert_rnn_ties_gs2_500k  the same with two updates per stored episode, 500k steps
 #                           (an ablation: does learning speed bound the ties arm's steady climb?)
+#   lbf15_qmix_expert_rnn_ties_advice_500k  the ties arm with the expert's advice on a quarter of the
+#                           learner's own steps (DAgger-style labels, advice_fraction 0.25), 500k steps:
+#                           do labels on the learner's states undo its deadlocks (agents loading beside
+#                           items they cannot lift alone, waiting for partners that never come)?
 #   lbf15_qmix_expert_rnn128_ties_500k  the ties arm with 128-unit GRU agents, 500k steps (an ablation:
 #                           does capacity bound it? cloning the expert at 256 units fits 84% against 77%)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
@@ -59,3 +63,7 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
                 policy: RnnPolicy, policy_kwargs: {hidden_dim: 128}, expert: {label_ties: true}}
+  - name: lbf15_qmix_expert_rnn_ties_advice_500k
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
+                policy: RnnPolicy, expert: {label_ties: true, advice_fraction: 0.25}}

@@ -63,13 +63,17 @@ def test_lbf_ties_are_the_moves_as_short_as_the_planned_one():
     assert not ties[:, LOAD].any(), "an action the mask forbids is never a tie"
 
 
-def test_lbf_ties_never_include_loading_while_the_group_is_away():
+def test_lbf_ties_let_a_waiting_agent_load():
     planner = LbfPlanner()
     mask = np.ones((2, 6), dtype=np.int8)
     # agent 0 stands next to the level-2 item; agent 1 (it needs both) is still on its way
     state = _state([(4, 4, 2), (-1, -1, 0)], [(3, 4, 1), (7, 0, 1)])
     actions, info = planner.plan_env(state, mask)
-    assert actions[0] == NONE and set(np.flatnonzero(info["ties"][0])) == {NONE}
+    assert actions[0] == NONE and set(np.flatnonzero(info["ties"][0])) == {NONE, LOAD}
+    assert set(np.flatnonzero(info["ties"][1])) - {int(actions[1])} <= set(MOVES), "the walker's ties are moves"
+    mask[0, LOAD] = 0
+    _, info = planner.plan_env(state, mask)
+    assert set(np.flatnonzero(info["ties"][0])) == {NONE}
 
 
 def test_every_lbf_tie_shortens_the_path_to_the_agents_target_by_one():
@@ -90,6 +94,9 @@ def test_every_lbf_tie_shortens_the_path_to_the_agents_target_by_one():
             for i in range(3):
                 others = set(np.flatnonzero(ties[e, i])) - {int(planned[i])}
                 n_tied += len(others)
+                assert others <= set(MOVES) | {LOAD}
+                if LOAD in others:  # loading while it waits on its cell for the group
+                    assert planned[i] == NONE and world.cell(*map(int, world.pos[i])) == info["targets"][i]
                 for move in others & set(MOVES):
                     dist = planner.distances(world, info["targets"][i], blocked)
                     r, c = map(int, world.pos[i])

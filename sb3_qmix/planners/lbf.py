@@ -290,16 +290,21 @@ class LbfPlanner(GridPlanner):
 
         Where the planned move shortens the agent's path to its target cell by one step, every
         other available move that does so too, into a cell no agent stands in now, is as good: the
-        search's tie-break picked one of them. Waits, detours and loading have no ties. (Loading
-        while waiting for the group is as good for one step, but taught as a tie it made learners
-        load beside items they could not lift until the episode ended.)
+        search's tie-break picked one of them. An agent waiting on its cell next to its item for the
+        rest of its group may load as well: loading short of the item's level changes nothing, and
+        an agent that loads while it waits spares the group timing its loads to the step. Other
+        waits, detours and loading have no ties.
         """
         n = len(actions)
         ties = np.zeros((n, len(LBF_ACTIONS.names)), dtype=bool)
         ties[np.arange(n), actions] = True
         occupied = set(starts)
         for i in range(n):
-            if int(actions[i]) not in MOVES or starts[i] == target[i]:
+            if starts[i] == target[i]:
+                if int(actions[i]) == NONE and heur[i] is not None and action_mask[i, LOAD]:
+                    ties[i, LOAD] = True  # (heur: it has an item; its target cell is next to it)
+                continue
+            if int(actions[i]) not in MOVES:
                 continue
             h = heur[i] if heur[i] is not None else self.distances(w, target[i], blocked)
             r, c = divmod(starts[i], w.n_cols)

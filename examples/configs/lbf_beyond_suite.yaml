@@ -7,6 +7,8 @@
 #                           policy loops in 7-8% of the episodes (0.92 greedy, 0.98 with 5% random
 #                           actions: benchmarks/eval_epsilon.py), as on RWARE, where memory fixed it
 #                           measured: 0.975 / 0.990 / 0.980 over seeds 0-2 (docs/results.md)
+#   lbf8_qmix_expert_200k(_ties)  8x8 at 200k, the recipe without and with label_ties (a first look
+#                           at ties on the task the defaults were chosen on)
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 #   lbf15_qmix_expert_rnn_pilot  GRU agents, 300k steps: does memory help here too? (a look, one seed)
@@ -37,6 +39,12 @@ experiments:
   - name: lbf8_qmix_expert_500k_rnn
     config: lbf_qmix_expert.yaml
     overrides: {total_timesteps: 500_000, policy: RnnPolicy}
+  - name: lbf8_qmix_expert_200k
+    config: lbf_qmix_expert.yaml
+    overrides: {total_timesteps: 200_000}
+  - name: lbf8_qmix_expert_200k_ties
+    config: lbf_qmix_expert.yaml
+    overrides: {total_timesteps: 200_000, expert: {label_ties: true}}
   - name: lbf15_qmix
     config: lbf_qmix.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000}

@@ -103,10 +103,10 @@ def main() -> None:
         for width in args.widths:
             for loss in args.losses:
                 th.manual_seed(args.seed)
-                # QMIX's own agent network (feed-forward, this width), so the clone can play as a QMIX model
-                model = QMIX("MlpPolicy", eval_env, seed=args.seed, policy_kwargs=dict(hidden_dim=width))
-                net = model.policy.agent_net
-                if name != "raw":
+                if name == "raw":  # QMIX's own agent network (feed-forward, this width): the clone can play
+                    model = QMIX("MlpPolicy", eval_env, seed=args.seed, policy_kwargs=dict(hidden_dim=width))
+                    net: AgentNetwork = model.policy.agent_net
+                else:  # the same network on the transformed observation (it cannot play lbforaging as it is)
                     net = MlpAgent(features.shape[-1], features.shape[1], ties.shape[-1], hidden_dim=width)
                 exact, tied = held_out_accuracy(net, features, actions, ties, args.updates, args.seed, loss)
                 played = ""

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 import torch as th
 import yaml
+from stable_baselines3.common.evaluation import evaluate_policy
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
@@ -32,26 +33,24 @@ from sb3_qmix import QMIX  # noqa: E402
 from sb3_qmix.envs import make_ma_vec_env  # noqa: E402
 
 
-def play(model: Any, env: Any, episodes: int, deterministic: bool, stuck_steps: int) -> tuple[np.ndarray, int, np.ndarray]:
-    """Play ``episodes`` episodes of the one-env VecEnv ``env``.
+class StuckCounter:
+    """An ``evaluate_policy`` callback: counts the episodes that end stuck, and every action taken.
 
-    :return: the team returns, the episodes stuck at their end, and the count of each action over all steps
+    An episode is stuck when its last ``steps`` joint actions are one and the same.
     """
-    returns, stuck, counts = [], 0, np.zeros(env.action_space.nvec.max(), dtype=np.int64)
-    for _ in range(episodes):
-        obs, state, start, total, joint = env.reset(), None, np.ones(1, dtype=bool), 0.0, []
-        while True:
-            actions, state = model.predict(obs, state=state, episode_start=start, deterministic=deterministic)
-            start = np.zeros(1, dtype=bool)
-            joint.append(tuple(actions[0]))
-            counts += np.bincount(actions[0], minlength=counts.size)
-            obs, reward, done, _ = env.step(actions)
-            total += float(reward[0])
-            if done[0]:
-                break
-        returns.append(total)
-        stuck += int(len(joint) >= stuck_steps and len(set(joint[-stuck_steps:])) == 1)
-    return np.array(returns), stuck, counts
+
+    def __init__(self, n_actions: int, steps: int) -> None:
+        self.steps, self.stuck, self.counts = steps, 0, np.zeros(n_actions, dtype=np.int64)
+        self._joint: dict[int, list[tuple[int, ...]]] = {}
+
+    def __call__(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        i, action = locals_["i"], locals_["actions"][locals_["i"]]
+        joint = self._joint.setdefault(i, [])
+        joint.append(tuple(int(a) for a in action))
+        self.counts += np.bincount(action, minlength=self.counts.size)
+        if locals_["done"]:
+            self.stuck += int(len(joint) >= self.steps and len(set(joint[-self.steps :])) == 1)
+            joint.clear()
 
 
 def main() -> None:
@@ -80,11 +79,14 @@ def main() -> None:
     for epsilon in args.epsilons:
         env = make_ma_vec_env(env_name, n_envs=1, seed=args.seed, env_kwargs=env_kwargs or None, vectorized=False)
         model.exploration_rate = epsilon
-        returns, stuck, counts = play(model, env, args.episodes, epsilon == 0.0, args.stuck_steps)
-        shares = np.round(counts / counts.sum(), 3).tolist()
+        counter = StuckCounter(int(env.action_space.nvec.max()), args.stuck_steps)
+        returns, _ = evaluate_policy(
+            model, env, args.episodes, deterministic=epsilon == 0.0, return_episode_rewards=True, callback=counter, warn=False
+        )
+        shares = np.round(counter.counts / counter.counts.sum(), 3).tolist()
         print(
-            f"epsilon {epsilon:<5}: return {returns.mean():.3f} +- {returns.std():.3f} (std over episodes), "
-            f"{stuck} of {args.episodes} episodes stuck, action shares {shares}",
+            f"epsilon {epsilon:<5}: return {np.mean(returns):.3f} +- {np.std(returns):.3f} (std over episodes), "
+            f"{counter.stuck} of {args.episodes} episodes stuck, action shares {shares}",
             flush=True,
         )
 

@@ -21,6 +21,10 @@
 #                           learner's own steps (DAgger-style labels, advice_fraction 0.25), 500k steps:
 #                           do labels on the learner's states undo its deadlocks (agents loading beside
 #                           items they cannot lift alone, waiting for partners that never come)?
+#   lbf15_qmix_expert_rnn_ties_stall5  the ties arm with the stall rescue (stall_steps 5): where the
+#                           agents' own steps left the state unchanged 5 times in a row, the expert
+#                           plays the next 5 steps, so its labels reach the deadlocks the greedy
+#                           learner ends in (55 of 100 greedy episodes of the ties arm, seed 0)
 #   lbf15_qmix_expert_rnn128_ties_500k  the ties arm with 128-unit GRU agents, 500k steps (an ablation:
 #                           does capacity bound it? cloning the expert at 256 units fits 84% against 77%)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
@@ -75,3 +79,7 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
                 policy: RnnPolicy, expert: {label_ties: true, advice_fraction: 0.25}}
+  - name: lbf15_qmix_expert_rnn_ties_stall5
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000,
+                policy: RnnPolicy, expert: {label_ties: true, stall_steps: 5}}

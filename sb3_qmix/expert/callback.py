@@ -17,6 +17,7 @@ from sb3_qmix.expert.gate import UncertaintyGate
 from sb3_qmix.expert.planner_calls import PlannerCaller
 from sb3_qmix.expert.recording import ExpertStepRecorder, ObsSlice, Recorder
 from sb3_qmix.expert.schedules import HandOverSchedule
+from sb3_qmix.expert.stalls import StallDetector
 from sb3_qmix.expert.validation import check_count, check_fraction
 
 GATE_SIGNALS = ("ensemble_std", "action_gap", "random")
@@ -45,7 +46,11 @@ class ExpertExplorationCallback(BaseCallback):
       ``0 .. h_max`` where ``h_max`` falls linearly from ``jump_start_steps`` to 0 over the first
       ``jump_start_fraction`` of training, so the learner takes over from ever earlier states;
     - **the uncertainty gate**: where an env's uncertainty exceeds the threshold, the planner
-      chooses its joint action (``plan_horizon`` steps in a row).
+      chooses its joint action (``plan_horizon`` steps in a row);
+    - **stall rescue** (``stall_steps``, off by default): where the agents' own steps have left the
+      env's global state unchanged ``stall_steps`` times in a row, the expert plays the next
+      ``stall_steps`` steps (:class:`~sb3_qmix.expert.stalls.StallDetector`), so that its
+      labels reach the states the learner's greedy policy cannot leave.
 
     Transitions the expert chose are stored with ``replay_buffer.expert = 1``. While the callback
     trains, QMIX can add DQfD's large-margin loss on them (``margin_loss_weight``, a weight or a
@@ -70,8 +75,8 @@ class ExpertExplorationCallback(BaseCallback):
     planner's wall time, for costly experts such as an LLM.
 
     Counting: a *query* is one env step handed to the expert (``n_queries``, failed ones
-    included; ``n_gated_queries``, ``n_warmup_queries`` and ``n_jump_start_queries`` split it by
-    cause), ``n_advice`` the advice-only calls (see ``advice_fraction``), ``n_expert_steps`` the
+    included; ``n_gated_queries``, ``n_warmup_queries``, ``n_jump_start_queries`` and
+    ``n_stall_queries`` split it by cause), ``n_advice`` the advice-only calls (see ``advice_fraction``), ``n_expert_steps`` the
     successful queries, ``n_plans`` the gated plans that started (a
     failed first step starts none), ``n_failures`` the failed queries, ``planner_seconds`` the
     planner's wall time. Rates are over every step this callback has seen (``n_steps``).
@@ -147,6 +152,11 @@ class ExpertExplorationCallback(BaseCallback):
         moves as short as the planned one) and store them with the step's label, so the margin
         loss teaches the set of equally good actions instead of the one its tie-break picked
         (:func:`~sb3_qmix.qmix.margin.large_margin_loss`).
+    :param stall_steps: after warm-up, hand an env to the expert for ``stall_steps`` steps once the
+        agents' own steps have left its global state (``observation["state"]``) unchanged that many
+        times in a row (0: off). Rescues count in ``n_stall_queries`` and within ``max_queries`` and
+        ``max_planner_seconds``, not within the gate's ``max_query_fraction``. On an env whose state
+        always moves (simple_spread's velocities) it never fires.
     :param expert_margin: deprecated name of ``margin_loss_weight``.
     :param expert_margin_gap: deprecated name of ``margin``.
     :param expert_margin_decay: deprecated name of ``margin_loss_decay``.
@@ -158,6 +168,7 @@ class ExpertExplorationCallback(BaseCallback):
         "n_gated_queries",
         "n_warmup_queries",
         "n_jump_start_queries",
+        "n_stall_queries",
         "n_advice",
         "n_expert_steps",
         "n_plans",
@@ -195,6 +206,7 @@ class ExpertExplorationCallback(BaseCallback):
         seed: int | None = None,
         verbose: int = 0,
         label_ties: bool = False,
+        stall_steps: int = 0,
         expert_margin: Any = UNSET,
         expert_margin_gap: Any = UNSET,
         expert_margin_decay: Any = UNSET,
@@ -215,6 +227,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.gate = UncertaintyGate(uncertainty_threshold, target_query_rate, int(plan_horizon), window, adapt_rate)
         self.budget = QueryBudget(max_query_fraction, max_queries, max_planner_seconds)
         self.schedule = HandOverSchedule(warmup_steps, warmup_expert_fraction, jump_start_steps, jump_start_fraction)
+        self.stalls = StallDetector(stall_steps)
         margin_loss_weight = renamed(expert_margin, "expert_margin", margin_loss_weight, "margin_loss_weight")
         margin = renamed(expert_margin_gap, "expert_margin_gap", margin, "margin")
         margin_loss_decay = renamed(expert_margin_decay, "expert_margin_decay", margin_loss_decay, "margin_loss_decay")
@@ -233,6 +246,7 @@ class ExpertExplorationCallback(BaseCallback):
         self.n_gated_queries = 0
         self.n_warmup_queries = 0
         self.n_jump_start_queries = 0
+        self.n_stall_queries = 0
         self.n_advice = 0
         self.n_expert_steps = 0
         self.n_plans = 0
@@ -314,6 +328,8 @@ class ExpertExplorationCallback(BaseCallback):
         self.logger.record("expert/n_queries", self.n_queries)
         self.logger.record("expert/n_expert_steps", self.n_expert_steps)
         self.logger.record("expert/n_advice", self.n_advice)
+        if self.stalls.enabled:
+            self.logger.record("expert/n_stall_queries", self.n_stall_queries)
         self.logger.record("expert/failures", self.n_failures)
         self.logger.record("expert/planner_seconds", self.planner_seconds)
         for counter in ("cache_hits", "cache_misses"):  # planners with a persistent answer cache (LLMPlanner(cache=))
@@ -337,7 +353,7 @@ class ExpertExplorationCallback(BaseCallback):
             print(
                 f"ExpertExplorationCallback: {self.n_queries} queries in {self.n_steps} env steps "
                 f"(rate {self.query_rate:.3f}: {self.n_warmup_queries} warm-up, {self.n_jump_start_queries} jump start, "
-                f"{self.n_gated_queries} gated in {self.n_plans} plans), {self.n_advice} advice, {self.n_failures} failures, "
+                f"{self.n_gated_queries} gated in {self.n_plans} plans, {self.n_stall_queries} stall rescues), {self.n_advice} advice, {self.n_failures} failures, "
                 f"{self.planner_seconds:.1f} s in the planner"
             )
 
@@ -420,6 +436,7 @@ class ExpertExplorationCallback(BaseCallback):
         continuing, new = empty, empty
         warming = model.num_timesteps < self.warmup_length
         forced = self.schedule.forced(warming)
+        rescued = self._rescued(obs, forced, warming)
         if warming:
             self.gate.remember(uncertainty)  # (the adaptive threshold starts from the last window)
         else:
@@ -428,17 +445,19 @@ class ExpertExplorationCallback(BaseCallback):
                 self.gate.remember(uncertainty)  # an adaptive threshold still needs samples to start from
             else:
                 self.budget.open(self.n_steps - n_envs, self.n_gated_queries)  # the gate's budget accrues from here
-                continuing, new = self._gated(uncertainty, forced)
+                continuing, new = self._gated(uncertainty, np.concatenate([forced, rescued]))
         self.schedule.advance()
-        forced, continuing, new = self._within_total_budget(forced, continuing, new)
+        forced, rescued, continuing, new = self._within_total_budget(forced, rescued, continuing, new)
         executed, used = actions.copy(), np.zeros(n_envs, dtype=bool)
-        chosen = np.concatenate([forced, continuing, new])
+        chosen = np.concatenate([forced, rescued, continuing, new])
         advised = empty if warming else self._advised(n_envs, chosen)
         if chosen.size + advised.size == 0:
+            self.stalls.acted(~used, rescued, np.zeros(0, dtype=bool))
             return executed, used
 
         self.n_queries += chosen.size
         self.n_gated_queries += continuing.size + new.size
+        self.n_stall_queries += rescued.size
         if warming:
             self.n_warmup_queries += forced.size
         else:
@@ -458,8 +477,9 @@ class ExpertExplorationCallback(BaseCallback):
         executed[good] = expert_actions[ok]
         used[good] = True
         self.n_expert_steps += int(ok.sum())
+        self.stalls.acted(~used, rescued, ok[forced.size : forced.size + rescued.size])
         # Gated plans: a new one that started promises plan_horizon - 1 more steps; a failure ends it.
-        new_ok = ok[forced.size + continuing.size :]
+        new_ok = ok[forced.size + rescued.size + continuing.size :]
         self.n_plans += int(new_ok.sum())
         self._plan_left[new[new_ok]] = self.plan_horizon - 1
         self._plan_left[continuing] -= 1
@@ -484,6 +504,7 @@ class ExpertExplorationCallback(BaseCallback):
     def _reset_envs(self, n_envs: int) -> None:
         self._plan_left = np.zeros(n_envs, dtype=np.int64)
         self.schedule.reset(n_envs, self._rng, self._progress_remaining())
+        self.stalls.reset(n_envs)
 
     def _new_episodes(self, envs: np.ndarray) -> None:
         """Per-episode draws for ``envs`` whose episode just started; a plan never outlives its episode."""
@@ -492,9 +513,20 @@ class ExpertExplorationCallback(BaseCallback):
             return
         self._plan_left[envs] = 0
         self.schedule.new_episodes(envs, self._rng, self._progress_remaining())
+        self.stalls.new_episodes(envs)
 
     def _progress_remaining(self) -> float:
         return float(getattr(getattr(self, "model", None), "_current_progress_remaining", 1.0))
+
+    def _rescued(self, obs: dict[str, np.ndarray], forced: np.ndarray, warming: bool) -> np.ndarray:
+        """Envs the stall rescue hands to the expert this step (none while warming up, or when it is off)."""
+        if not self.stalls.enabled:
+            return np.zeros(0, dtype=np.int64)
+        busy = np.ones(len(obs["state"]), dtype=bool)
+        if not warming:
+            busy[:] = False
+            busy[forced] = True
+        return self.stalls.rescues(obs["state"], busy)
 
     def _gated(self, uncertainty: np.ndarray, forced: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Envs the gate hands to the expert: plans going on, then new crossings, within the rate budget."""
@@ -520,10 +552,18 @@ class ExpertExplorationCallback(BaseCallback):
         return continuing, new
 
     def _within_total_budget(
-        self, forced: np.ndarray, continuing: np.ndarray, new: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Apply ``max_queries`` and ``max_planner_seconds``; a plan cut there ends (it never resumes later)."""
+        self, forced: np.ndarray, rescued: np.ndarray, continuing: np.ndarray, new: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Apply ``max_queries`` and ``max_planner_seconds``; a plan or rescue cut there ends (it never resumes later).
+
+        Rescues are cut after the gate's plans and before the schedules.
+        """
         assert self._plan_left is not None
-        kept = self.budget.within_total(forced, continuing, new, self.n_queries + self.n_advice, self.planner_seconds)
-        self._plan_left[np.setdiff1d(continuing, kept[1])] = 0
-        return kept
+        unplanned = np.concatenate([rescued, forced])
+        kept_unplanned, continuing_kept, new_kept = self.budget.within_total(
+            unplanned, continuing, new, self.n_queries + self.n_advice, self.planner_seconds
+        )
+        self._plan_left[np.setdiff1d(continuing, continuing_kept)] = 0
+        rescued_kept = kept_unplanned[: min(rescued.size, kept_unplanned.size)]
+        self.stalls.cancel(rescued[rescued_kept.size :])
+        return kept_unplanned[rescued_kept.size :], rescued_kept, continuing_kept, new_kept

@@ -76,10 +76,10 @@ class ExpertExplorationCallback(BaseCallback):
 
     Counting: a *query* is one env step handed to the expert (``n_queries``, failed ones
     included; ``n_gated_queries``, ``n_warmup_queries``, ``n_jump_start_queries`` and
-    ``n_stall_queries`` split it by cause), ``n_advice`` the advice-only calls (see ``advice_fraction``), ``n_expert_steps`` the
-    successful queries, ``n_plans`` the gated plans that started (a
-    failed first step starts none), ``n_failures`` the failed queries, ``planner_seconds`` the
-    planner's wall time. Rates are over every step this callback has seen (``n_steps``).
+    ``n_stall_queries`` split it by cause), ``n_advice`` the advice-only calls (see
+    ``advice_fraction``), ``n_expert_steps`` the successful queries, ``n_plans`` the gated plans
+    that started (a failed first step starts none), ``n_failures`` the failed queries,
+    ``planner_seconds`` the planner's wall time. Rates are over every step this callback has seen (``n_steps``).
 
     :param planner: a :class:`~sb3_qmix.planners.BasePlanner` or any object whose
         ``predict(observation) -> (actions, state)`` takes the adapter's Dict observation batched over
@@ -353,7 +353,8 @@ class ExpertExplorationCallback(BaseCallback):
             print(
                 f"ExpertExplorationCallback: {self.n_queries} queries in {self.n_steps} env steps "
                 f"(rate {self.query_rate:.3f}: {self.n_warmup_queries} warm-up, {self.n_jump_start_queries} jump start, "
-                f"{self.n_gated_queries} gated in {self.n_plans} plans, {self.n_stall_queries} stall rescues), {self.n_advice} advice, {self.n_failures} failures, "
+                f"{self.n_gated_queries} gated in {self.n_plans} plans, {self.n_stall_queries} stall rescues), "
+                f"{self.n_advice} advice, {self.n_failures} failures, "
                 f"{self.planner_seconds:.1f} s in the planner"
             )
 

@@ -293,7 +293,7 @@ def allocation_main(args: argparse.Namespace) -> None:
     from sb3_qmix.planners.allocation import AllocationPrompt
 
     out, summary = start_run(args)
-    sweep = sorted(int(n) for n in args.sweep.split(","))
+    sweep = sorted(int(n) for n in args.sweep.split(",") if n.strip())  # empty: the base model and references only
     # one prompt for the records, the fine-tune and (through the adapter's record) the tuned planner
     prompt = AllocationPrompt(facts=args.alloc_prompt == "facts")
     summary["prompt_format"] = prompt.version
@@ -322,7 +322,8 @@ def collect_allocation_records(
     from sb3_qmix.finetune import collect_expert_dataset, read_dataset
 
     env_kwargs = {"N": args.n_agents}
-    train_path = collect_expert_dataset("simple_spread_v3", n_samples=max(sweep + [args.pool or 0]), path=out / "train.jsonl",
+    n_train = max(sweep + [args.pool or 0, 1])
+    train_path = collect_expert_dataset("simple_spread_v3", n_samples=n_train, path=out / "train.jsonl",
                                         seed=args.seed, mode="allocate", prompt=prompt, explore=args.explore,
                                         env_kwargs=env_kwargs, progress=False)  # fmt: skip
     heldout_path = collect_expert_dataset("simple_spread_v3", n_samples=args.n_heldout, path=out / "heldout.jsonl",
@@ -467,7 +468,8 @@ def parse_args() -> argparse.Namespace:
         help="actions: imitate A*'s moves; allocate: learn the optimal allocation, A* executes it",
     )
     parser.add_argument("--sweep", default="250,500,1000,2000",
-                        help="allocation mode: training sample counts, each fine-tuned from the base model")  # fmt: skip
+                        help="allocation mode: training sample counts, each fine-tuned from the base model "
+                             "('': none, the base model and the references only)")  # fmt: skip
     parser.add_argument(
         "--alloc-prompt",
         default="ranked",

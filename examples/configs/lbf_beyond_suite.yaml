@@ -25,6 +25,10 @@
 #                           agents' own steps left the state unchanged 5 times in a row, the expert
 #                           plays the next 5 steps, so its labels reach the deadlocks the greedy
 #                           learner ends in (55 of 100 greedy episodes of the ties arm, seed 0)
+#   lbf15_qmix_expert_rnn_ties_js_500k  the ties arm with JSRL's jump start (the expert plays the first
+#                           h ~ U{0..h_max} steps of each episode, h_max falling from 25 to 0 over 75% of
+#                           training), 500k steps: a curriculum from the end, JSRL's case of sparse
+#                           long-horizon tasks (on simple_spread, dense, it added nothing)
 #   lbf15_qmix_expert_rnn128_ties_500k  the ties arm with 128-unit GRU agents, 500k steps (an ablation:
 #                           does capacity bound it? cloning the expert at 256 units fits 84% against 77%)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
@@ -83,3 +87,7 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 1_000_000,
                 policy: RnnPolicy, expert: {label_ties: true, stall_steps: 5}}
+  - name: lbf15_qmix_expert_rnn_ties_js_500k
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
+                policy: RnnPolicy, expert: {label_ties: true, jump_start_steps: 25, jump_start_fraction: 0.75}}

@@ -60,7 +60,8 @@ def start_run(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
     command = "python benchmarks/finetune_quality.py " + " ".join(sys.argv[1:])
     summary: dict[str, Any] = {
         "command": command,
-        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}",
+        "machine": f"{platform.processor() or platform.machine()}, {os.cpu_count()} cores, torch threads {args.threads}, "
+        f"CPU capability {torch.backends.cpu.get_cpu_capability()}",
         "settings": vars(args),
         "load_before": load_avg(),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),

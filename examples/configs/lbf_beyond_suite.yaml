@@ -25,6 +25,10 @@
 #                           agents' own steps left the state unchanged 5 times in a row, the expert
 #                           plays the next 5 steps, so its labels reach the deadlocks the greedy
 #                           learner ends in (55 of 100 greedy episodes of the ties arm, seed 0)
+#   lbf15_qmix_expert_rnn_ties_g99_500k  the ties arm with EPyMARL's discount (gamma 0.99 instead of the
+#                           LBF configs' 0.9), 500k steps: on 15x15 an item can be 20 or more steps away,
+#                           and 0.9^20 = 0.12 makes loading beside the nearest item look better than
+#                           walking to the group's (the deadlocks)
 #   lbf15_qmix_expert_rnn_ties_js_500k  the ties arm with JSRL's jump start (the expert plays the first
 #                           h ~ U{0..h_max} steps of each episode, h_max falling from 25 to 0 over 75% of
 #                           training), 500k steps: a curriculum from the end, JSRL's case of sparse
@@ -91,3 +95,7 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
                 policy: RnnPolicy, expert: {label_ties: true, jump_start_steps: 25, jump_start_fraction: 0.75}}
+  - name: lbf15_qmix_expert_rnn_ties_g99_500k
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
+                policy: RnnPolicy, algorithm: {gamma: 0.99}, expert: {label_ties: true}}

@@ -24,11 +24,12 @@
 #   lbf15_qmix_expert_rnn_ties_stall5  the ties arm with the stall rescue (stall_steps 5): where the
 #                           agents' own steps left the state unchanged 5 times in a row, the expert
 #                           plays the next 5 steps, so its labels reach the deadlocks the greedy
-#                           learner ends in (55 of 100 greedy episodes of the ties arm, seed 0)
+#                           learner ends in (55 of 100 greedy episodes of the ties arm, seed 0);
+#                           measured, seed 0: 0.238 (ties arm 0.248), 58 of 100 stuck
 #   lbf15_qmix_expert_rnn_ties_g99_500k  the ties arm with EPyMARL's discount (gamma 0.99 instead of the
 #                           LBF configs' 0.9), 500k steps: on 15x15 an item can be 20 or more steps away,
 #                           and 0.9^20 = 0.12 makes loading beside the nearest item look better than
-#                           walking to the group's (the deadlocks)
+#                           walking to the group's (the deadlocks); measured, seed 0: 0.030
 #   lbf15_qmix_expert_rnn_ties_js_500k  the ties arm with JSRL's jump start (the expert plays the first
 #                           h ~ U{0..h_max} steps of each episode, h_max falling from 25 to 0 over 75% of
 #                           training), 500k steps: a curriculum from the end, JSRL's case of sparse

@@ -33,7 +33,8 @@
 #   lbf15_qmix_expert_rnn_ties_js_500k  the ties arm with JSRL's jump start (the expert plays the first
 #                           h ~ U{0..h_max} steps of each episode, h_max falling from 25 to 0 over 75% of
 #                           training), 500k steps: a curriculum from the end, JSRL's case of sparse
-#                           long-horizon tasks (on simple_spread, dense, it added nothing)
+#                           long-horizon tasks (on simple_spread, dense, it added nothing);
+#                           measured, seed 0: 0.254 at 500k, 66 of 100 stuck
 #   lbf15_qmix_expert_rnn128_ties_500k  the ties arm with 128-unit GRU agents, 500k steps (an ablation:
 #                           does capacity bound it? cloning the expert at 256 units fits 84% against 77%)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is

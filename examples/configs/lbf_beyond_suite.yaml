@@ -9,6 +9,8 @@
 #                           measured: 0.975 / 0.990 / 0.980 over seeds 0-2 (docs/results.md)
 #   lbf8_qmix_expert_200k(_ties)  8x8 at 200k, the recipe without and with label_ties (a first look
 #                           at ties on the task the defaults were chosen on)
+#   lbf8_qmix_expert_200k_stall5  the 200k recipe with the stall rescue (stall_steps 5): MLP agents'
+#                           greedy loops (the same joint action into a wall) are stalls
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 #   lbf15_qmix_expert_rnn_pilot  GRU agents, 300k steps: does memory help here too? (a look, one seed)
@@ -101,3 +103,6 @@ experiments:
     config: lbf_qmix_expert.yaml
     overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
                 policy: RnnPolicy, algorithm: {gamma: 0.99}, expert: {label_ties: true}}
+  - name: lbf8_qmix_expert_200k_stall5
+    config: lbf_qmix_expert.yaml
+    overrides: {total_timesteps: 200_000, expert: {stall_steps: 5}}

@@ -10,7 +10,8 @@
 #   lbf8_qmix_expert_200k(_ties)  8x8 at 200k, the recipe without and with label_ties (a first look
 #                           at ties on the task the defaults were chosen on)
 #   lbf8_qmix_expert_200k_stall5  the 200k recipe with the stall rescue (stall_steps 5): MLP agents'
-#                           greedy loops (the same joint action into a wall) are stalls
+#                           greedy loops (the same joint action into a wall) are stalls;
+#                           measured: 0.897 over 3 seeds against the recipe's 0.802 (+0.095 ± 0.102)
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 #   lbf15_qmix_expert_rnn_pilot  GRU agents, 300k steps: does memory help here too? (a look, one seed)

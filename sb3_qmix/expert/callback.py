@@ -523,10 +523,8 @@ class ExpertExplorationCallback(BaseCallback):
         """Envs the stall rescue hands to the expert this step (none while warming up, or when it is off)."""
         if not self.stalls.enabled:
             return np.zeros(0, dtype=np.int64)
-        busy = np.ones(len(obs["state"]), dtype=bool)
-        if not warming:
-            busy[:] = False
-            busy[forced] = True
+        busy = np.full(len(obs["state"]), warming)  # warming up: no env is rescued, and no count runs
+        busy[forced] = True
         return self.stalls.rescues(obs["state"], busy)
 
     def _gated(self, uncertainty: np.ndarray, forced: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

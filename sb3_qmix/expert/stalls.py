@@ -61,14 +61,13 @@ class StallDetector:
             not rescued, and their counts start again.
         :return: the rescued envs, rescues going on first, int64.
         """
-        state = np.asarray(state)
+        state = np.asarray(state).reshape(len(state), -1)
         if self._count.shape[0] != state.shape[0]:
             self.reset(state.shape[0])
         if self._prev is not None:
-            same = np.all(state.reshape(state.shape[0], -1) == self._prev, axis=1)
-            stalled = same & self._agents_acted
+            stalled = np.all(state == self._prev, axis=1) & self._agents_acted
             self._count = np.where(stalled, self._count + 1, 0)
-        self._prev = state.reshape(state.shape[0], -1).copy()
+        self._prev = state.copy()
         self._count[busy] = 0
         self._left[busy] = 0
         going_on = np.flatnonzero(self._left > 0)

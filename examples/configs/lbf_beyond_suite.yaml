@@ -12,6 +12,9 @@
 #   lbf8_qmix_expert_200k_stall5  the 200k recipe with the stall rescue (stall_steps 5): MLP agents'
 #                           greedy loops (the same joint action into a wall) are stalls;
 #                           measured: 0.897 over 3 seeds against the recipe's 0.802 (+0.095 ± 0.102)
+#   lbf8_qmix_expert_200k_q245  the stall arm's control: the recipe with the gate's rate raised from
+#                           20% to 24.5% of the steps, so that it makes about as many expert calls as
+#                           the stall arm (56,124 against 47,927): is the rescue's gain the extra data?
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 #   lbf15_qmix_expert_rnn_pilot  GRU agents, 300k steps: does memory help here too? (a look, one seed)
@@ -107,3 +110,6 @@ experiments:
   - name: lbf8_qmix_expert_200k_stall5
     config: lbf_qmix_expert.yaml
     overrides: {total_timesteps: 200_000, expert: {stall_steps: 5}}
+  - name: lbf8_qmix_expert_200k_q245
+    config: lbf_qmix_expert.yaml
+    overrides: {total_timesteps: 200_000, expert: {target_query_rate: 0.245}}

@@ -18,6 +18,11 @@ set of its ties (``-log`` of their summed probability: what a margin over the ti
 ``--egocentric`` also tries the observation with every (row, col) made relative to the agent's cell.
 ``--eval-episodes K`` also plays each raw-observation clone greedily on lbforaging itself (seeds
 from 10,000, as the runner's final evaluation): the return pure imitation reaches.
+``--oracle-allocation`` also trains (and, with ``--eval-episodes``, plays) a clone whose input adds
+the expert's own allocation for the agent, asked of the planner at every step: its target cell
+and its item, relative to the agent's cell. What that clone gains over the raw one is what the
+allocation (which agent serves which item) costs the decentralised agents; what it still misses
+is the rest (paths around the others, timing the loads).
 """
 
 from __future__ import annotations
@@ -42,6 +47,61 @@ def egocentric(obs: np.ndarray, n_food: int) -> np.ndarray:
     present = (triples[..., 2:3] > 0).astype(obs.dtype)
     own = triples[:, :, n_food : n_food + 1, :2]
     return np.concatenate([(triples[..., :2] - own) * present, triples[..., 2:3], present], -1).reshape(*obs.shape[:2], -1)
+
+
+class AllocationOracle:
+    """``LbfPlanner`` that also tells each agent its part of the allocation, as features.
+
+    :meth:`predict_with_ties` plans as the planner does and keeps, per step, each agent's target
+    cell and item relative to its own cell and whether it has an item (:meth:`features`), so
+    ``expert_rollouts`` records them beside the observations.
+    """
+
+    n_features = 5
+
+    def __init__(self, planner: LbfPlanner) -> None:
+        self.planner = planner
+        self.recorded: list[np.ndarray] = []
+
+    def plan(self, observation: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:return: actions ``(E, N)``, ties ``(E, N, A)`` and allocation features ``(E, N, 5)``"""
+        states, masks = observation["state"], observation["action_mask"]
+        actions, ties, features = [], [], []
+        for state, mask in zip(states, masks, strict=True):
+            act, info = self.planner.plan_env(state, mask)
+            world = self.planner.task.parse_state(state, mask.shape[0])
+            feats = np.zeros((mask.shape[0], self.n_features), dtype=np.float32)
+            for i, (food, cell) in enumerate(zip(info["food"], info["targets"], strict=True)):
+                row, col = world.pos[i]
+                feats[i, :2] = np.array(divmod(int(cell), world.n_cols)) - (row, col)
+                if food >= 0:
+                    feats[i, 2:4] = world.food[food, :2] - (row, col)
+                    feats[i, 4] = 1.0
+            actions.append(act)
+            ties.append(info["ties"])
+            features.append(feats)
+        return np.stack(actions).astype(np.int64), np.stack(ties), np.stack(features)
+
+    def predict_with_ties(self, observation: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The planner's actions and ties; the step's allocation features are kept in ``recorded``."""
+        actions, ties, features = self.plan(observation)
+        self.recorded.append(features)
+        return actions, ties
+
+
+class OracleClone:
+    """A clone trained on observation + allocation features, played greedily with SB3's ``predict``."""
+
+    def __init__(self, net: AgentNetwork, oracle: AllocationOracle) -> None:
+        self.net, self.oracle = net, oracle
+
+    def predict(self, observation: dict[str, np.ndarray], state: object = None, episode_start: object = None,
+                deterministic: bool = True) -> tuple[np.ndarray, None]:  # fmt: skip
+        features = self.oracle.plan(observation)[2]
+        x = th.tensor(np.concatenate([observation["obs"], features], -1), dtype=th.float32)
+        with th.no_grad():
+            q = self.net(x)[0].masked_fill(~th.tensor(observation["action_mask"], dtype=th.bool), -th.inf)
+        return q.argmax(-1).numpy(), None
 
 
 def held_out_accuracy(
@@ -85,19 +145,24 @@ def main() -> None:
     parser.add_argument("--updates", type=int, default=4000, help="Adam updates of 256 agent-steps")
     parser.add_argument("--losses", nargs="+", default=["exact", "tied"], choices=["exact", "tied"])
     parser.add_argument("--egocentric", action="store_true")
+    parser.add_argument("--oracle-allocation", action="store_true", help="also a clone told the expert's allocation")
     parser.add_argument("--eval-episodes", type=int, default=0, help="greedy episodes of each raw clone (0: none)")
     parser.add_argument("--seed", type=int, default=1)
     args = parser.parse_args()
     th.set_num_threads(1)
     env_kwargs = json.loads(args.env_kwargs)
     env = make_ma_vec_env(args.env, n_envs=8, seed=args.seed, env_kwargs=env_kwargs)
-    obs, actions, ties = expert_rollouts(env, LbfPlanner(env), 8 * args.steps, args.explore, args.seed)
+    oracle = AllocationOracle(LbfPlanner(env))
+    obs, actions, ties = expert_rollouts(env, oracle, 8 * args.steps, args.explore, args.seed)
+    allocation = np.concatenate(oracle.recorded)[: len(obs)]
     env.close()
     n_food = (obs.shape[-1] // 3) - obs.shape[1]
     print(f"{args.env} {env_kwargs}: {actions.size} agent-steps; torch CPU capability {th.backends.cpu.get_cpu_capability()}")
     print(f"expert action shares: {np.round(np.bincount(actions.reshape(-1), minlength=6) / actions.size, 3).tolist()}")
     print(f"agent-steps with a tie: {(ties.sum(-1) > 1).mean():.3f}; mean tied moves {ties.sum(-1).mean():.2f}")
     variants = [("raw", obs)] + ([("egocentric", egocentric(obs, n_food))] if args.egocentric else [])
+    if args.oracle_allocation:
+        variants.append(("oracle-allocation", np.concatenate([obs, allocation], -1)))
     eval_env = make_ma_vec_env(args.env, n_envs=1, seed=10_000, env_kwargs=env_kwargs, vectorized=False)
     for name, features in variants:
         for width in args.widths:
@@ -106,13 +171,17 @@ def main() -> None:
                 if name == "raw":  # QMIX's own agent network (feed-forward, this width): the clone can play
                     model = QMIX("MlpPolicy", eval_env, seed=args.seed, policy_kwargs=dict(hidden_dim=width))
                     net: AgentNetwork = model.policy.agent_net
-                else:  # the same network on the transformed observation (it cannot play lbforaging as it is)
+                else:  # the same network on the transformed observation
                     net = MlpAgent(features.shape[-1], features.shape[1], ties.shape[-1], hidden_dim=width)
                 exact, tied = held_out_accuracy(net, features, actions, ties, args.updates, args.seed, loss)
                 played = ""
-                if args.eval_episodes and name == "raw":
-                    model.policy.set_training_mode(False)
-                    mean, std = mean_return(model, eval_env, args.eval_episodes)
+                if args.eval_episodes and name != "egocentric":  # (lbforaging gives no egocentric observation)
+                    if name == "raw":
+                        model.policy.set_training_mode(False)
+                        player: object = model
+                    else:
+                        player = OracleClone(net, AllocationOracle(LbfPlanner(eval_env)))
+                    mean, std = mean_return(player, eval_env, args.eval_episodes)
                     played = f"; greedy return {mean:.3f} +- {std:.3f} over {args.eval_episodes} episodes"
                 print(
                     f"{name} observation, MlpAgent {width}, {loss} loss: held-out accuracy {exact:.3f} on the expert's "

@@ -43,6 +43,10 @@
 #                           measured, seed 0: 0.254 at 500k, 66 of 100 stuck
 #   lbf15_qmix_expert_rnn128_ties_500k  the ties arm with 128-unit GRU agents, 500k steps (an ablation:
 #                           does capacity bound it? cloning the expert at 256 units fits 84% against 77%)
+#                           measured, seed 0: 0.199 at 500k (and 0.184 with gradient_steps 2)
+#   lbf15_qmix_expert_rnn_ties_imit_500k  the ties arm leaning on imitation, 500k steps: half of each
+#                           minibatch from demonstrations and the margin loss at weight 3 (a clone
+#                           trained on 160k expert steps plays 0.326, above the arm's 0.236 at 1M)
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
 # Foraging-15x15-4p-4f-v3 with max_num_food 5.
 #   sb3-qmix benchmark examples/configs/lbf_beyond_suite.yaml --workers 2
@@ -113,3 +117,7 @@ experiments:
   - name: lbf8_qmix_expert_200k_q245
     config: lbf_qmix_expert.yaml
     overrides: {total_timesteps: 200_000, expert: {target_query_rate: 0.245}}
+  - name: lbf15_qmix_expert_rnn_ties_imit_500k
+    config: lbf_qmix_expert.yaml
+    overrides: {env: "lbforaging:Foraging-15x15-4p-4f-v3", env_kwargs: {max_num_food: 5}, total_timesteps: 500_000,
+                policy: RnnPolicy, expert: {label_ties: true, expert_batch_share: 0.5, margin_loss_weight: 3.0}}

@@ -15,6 +15,7 @@
 #   lbf8_qmix_expert_200k_q245  the stall arm's control: the recipe with the gate's rate raised from
 #                           20% to 24.5% of the steps, so that it makes about as many expert calls as
 #                           the stall arm (56,124 against 47,927): is the rescue's gain the extra data?
+#                           measured: 0.830 over 3 seeds; the rescue minus this control +0.067 ± 0.100
 #   lbf15_qmix              plain QMIX on 15x15, 4 players, 5 foods, 1M steps
 #   lbf15_qmix_expert       the same with the expert
 #   lbf15_qmix_expert_rnn_pilot  GRU agents, 300k steps: does memory help here too? (a look, one seed)

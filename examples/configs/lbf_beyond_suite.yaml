@@ -48,6 +48,7 @@
 #   lbf15_qmix_expert_rnn_ties_imit_500k  the ties arm leaning on imitation, 500k steps: half of each
 #                           minibatch from demonstrations and the margin loss at weight 3 (a clone
 #                           trained on 160k expert steps plays 0.326, above the arm's 0.236 at 1M)
+#                           measured, seed 0: 0.266 at 500k, 60 of 100 stuck
 # lbforaging 2.0 registers 15x15-4p with at most 4 foods: EPyMARL's Foraging-15x15-4p-5f is
 # Foraging-15x15-4p-4f-v3 with max_num_food 5.
 #   sb3-qmix benchmark examples/configs/lbf_beyond_suite.yaml --workers 2

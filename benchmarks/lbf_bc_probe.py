@@ -52,9 +52,9 @@ def egocentric(obs: np.ndarray, n_food: int) -> np.ndarray:
 class AllocationOracle:
     """``LbfPlanner`` that also tells each agent its part of the allocation, as features.
 
-    :meth:`predict_with_ties` plans as the planner does and keeps, per step, each agent's target
-    cell and item relative to its own cell and whether it has an item (:meth:`features`), so
-    ``expert_rollouts`` records them beside the observations.
+    :meth:`plan` gives the planner's actions and ties and, per agent, its target cell and item
+    relative to its own cell and whether it has an item; :meth:`predict_with_ties` keeps those
+    features in ``recorded``, so ``expert_rollouts`` collects them beside the observations.
     """
 
     n_features = 5

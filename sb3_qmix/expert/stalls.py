@@ -3,9 +3,8 @@
 A stall is a state the learner's greedy policy cannot leave: on LBF, agents loading beside food
 they cannot lift alone while their partners are elsewhere, or walking into a wall. The expert
 never stalls, so its demonstrations never show the way out, and nothing in the uncertainty gate
-is built to find these states. A rescue hands the stalled env
-to the expert, whose steps there carry the margin loss: labels on exactly the states where the
-learner's greedy action is wrong.
+is built to find these states. A rescue hands the stalled env to the expert, whose steps there
+carry the margin loss: labels on exactly the states where the learner's greedy action is wrong.
 """
 
 from __future__ import annotations

@@ -230,14 +230,21 @@ def with_conflict_share(records: list[dict[str, Any]], share: float, seed: int) 
     rng = np.random.default_rng(seed)
     hard = [records[i] for i in rng.permutation(np.flatnonzero(conflict))]
     easy = [records[i] for i in rng.permutation(np.flatnonzero(~conflict))]
+    return interleave(hard[::-1], easy[::-1], share)  # reversed: the order of the earlier sessions' runs
+
+
+def interleave(first: list[dict[str, Any]], rest: list[dict[str, Any]], share: float) -> list[dict[str, Any]]:
+    """``first`` and ``rest`` merged, each in its own order, so that every prefix holds about ``share`` of
+    ``first`` while it lasts."""
     out: list[dict[str, Any]] = []
-    n_hard = 0
-    while hard or easy:
-        if hard and (not easy or n_hard < share * (len(out) + 1)):
-            out.append(hard.pop())
-            n_hard += 1
+    i = j = 0
+    while i < len(first) or j < len(rest):
+        if i < len(first) and (j == len(rest) or i < share * (len(out) + 1)):
+            out.append(first[i])
+            i += 1
         else:
-            out.append(easy.pop())
+            out.append(rest[j])
+            j += 1
     return out
 
 
@@ -299,9 +306,8 @@ def allocation_main(args: argparse.Namespace) -> None:
     prompt = AllocationPrompt(facts=args.alloc_prompt == "facts")
     summary["prompt_format"] = prompt.version
     train, heldout = collect_allocation_records(args, out, prompt, sweep, summary)
-    summary["agreement"] = {name: allocation_agreement(fn, heldout) for name, fn in allocation_references(args.seed).items()}
-    for name in list(summary["agreement"]):
-        report_allocation(summary, name)
+    for name, fn in allocation_references(args.seed).items():
+        measure_agreement(summary, name, fn, heldout)
     summary["team_return"] = {}
     drive_allocation(args, out, summary, "A*", AStarPlanner())
     if not args.skip_base:
@@ -315,10 +321,13 @@ def allocation_main(args: argparse.Namespace) -> None:
 
 def collect_allocation_records(
     args: argparse.Namespace, out: Path, prompt: Any, sweep: list[int], summary: dict[str, Any]
-) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+) -> tuple[list[dict[str, Any]], dict[str, list[dict[str, Any]]]]:
     """Collect the optimal-allocation records (OUT/train.jsonl, OUT/heldout.jsonl); note their conflict shares.
 
-    :return: the training records (reordered to ``--conflict-share`` when given) and the held-out records
+    :return: the training records (reordered to ``--conflict-share`` and mixed with
+        ``--start-share`` episode starts when given) and the held-out sets by summary key:
+        ``"agreement"``, the rollout records, and ``"agreement_starts"``, ``--n-heldout-starts``
+        episode starts (when > 0)
     """
     from sb3_qmix.finetune import collect_expert_dataset, read_dataset
 
@@ -337,17 +346,60 @@ def collect_allocation_records(
     }
     if args.conflict_share is not None:
         train = with_conflict_share(train, args.conflict_share, args.seed)
+    if args.start_share:
+        starts = collect_start_records(args, out / "train_starts.jsonl", prompt, round(args.start_share * max(sweep)),
+                                       START_SEED + args.seed)  # fmt: skip
+        summary["conflict_share"]["train_starts"] = float(nearest_conflicts(starts).mean())
+        train = interleave(starts, train, args.start_share)
+    if args.conflict_share is not None or args.start_share:
         summary["conflict_share"]["train_used"] = [float(nearest_conflicts(train[:n]).mean()) for n in sweep]
+    held = {"agreement": heldout}
+    if args.n_heldout_starts > 0:
+        held["agreement_starts"] = collect_start_records(args, out / "heldout_starts.jsonl", prompt,
+                                                         args.n_heldout_starts, START_SEED - 1)  # fmt: skip
+        summary["conflict_share"]["heldout_starts"] = float(nearest_conflicts(held["agreement_starts"]).mean())
     print(f"  conflict states (two agents' nearest landmarks coincide): {summary['conflict_share']}", flush=True)
-    return train, heldout
+    return train, held
 
 
-def report_allocation(summary: dict[str, Any], name: str) -> None:
-    """Print the summary's allocation agreement ``name``: per agent, per state, on conflict states and elsewhere."""
-    v = summary["agreement"][name]
+def measure_agreement(summary: dict[str, Any], name: str, allocate: Any, held: dict[str, list[dict[str, Any]]]) -> dict:
+    """Agreement of ``allocate`` on each held-out set, into the summary under the set's key, printed.
+
+    :return: its agreement on the rollout records
+    """
+    for key, records in held.items():
+        summary.setdefault(key, {})[name] = allocation_agreement(allocate, records)
+        report_allocation(summary, name, key)
+    return summary["agreement"][name]
+
+
+#: seeds of the episode-start records: training ones at START_SEED + --seed, held-out ones at START_SEED - 1
+START_SEED = 3_000_000
+
+
+def collect_start_records(args: argparse.Namespace, path: Path, prompt: Any, n: int, seed: int) -> list[dict[str, Any]]:
+    """``n`` optimal-allocation records of episode starts (one-step episodes, so every state is a reset).
+
+    These are the states an allocator asked once per episode sees: agents far from the landmarks,
+    about 80% of them conflicts, against about 25% along A*'s rollouts.
+    """
+    from sb3_qmix.finetune import collect_expert_dataset, read_dataset
+
+    if n < 1:
+        return []
+    return read_dataset(collect_expert_dataset("simple_spread_v3", n_samples=n, path=path, seed=seed, mode="allocate",
+                                               prompt=prompt, explore=0.0,
+                                               env_kwargs={"N": args.n_agents, "max_cycles": 1}, progress=False))  # fmt: skip
+
+
+def report_allocation(summary: dict[str, Any], name: str, key: str = "agreement") -> None:
+    """Print the summary's allocation agreement ``name`` (on the episode starts: ``key="agreement_starts"``):
+    per agent, per state, on conflict states and elsewhere."""
+    v = summary[key][name]
     keys = ("state_agreement_on_conflicts", "state_agreement_elsewhere")
     hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
-    print(f"  {name}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
+    where = " on episode starts" if key == "agreement_starts" else ""
+    print(f"  {name}{where}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
           f"(conflict states {hard}, others {easy})", flush=True)  # fmt: skip
 
 
@@ -373,7 +425,7 @@ def drive_allocation(args: argparse.Namespace, out: Path, summary: dict[str, Any
 
 
 def measure_base_allocation(
-    args: argparse.Namespace, out: Path, prompt: Any, heldout: list[dict[str, Any]], summary: dict[str, Any]
+    args: argparse.Namespace, out: Path, prompt: Any, heldout: dict[str, list[dict[str, Any]]], summary: dict[str, Any]
 ) -> None:
     """The base model's zero-shot agreement under both decodings, and its team return (sequential decoding)."""
     from sb3_qmix.planners import LLMPlanner
@@ -381,9 +433,7 @@ def measure_base_allocation(
     base = LLMPlanner(mode="allocate", prompt=prompt, seed=args.seed, progress=False)
     for decoding in ("sequential", "joint"):
         base.decoding = decoding
-        name = f"base Gemma 3 270M, zero-shot ({decoding})"
-        summary["agreement"][name] = allocation_agreement(base.allocate, heldout)
-        report_allocation(summary, name)
+        measure_agreement(summary, f"base Gemma 3 270M, zero-shot ({decoding})", base.allocate, heldout)
     base.decoding = "sequential"
     drive_allocation(args, out, summary, "base Gemma 3 270M + A* (sequential)", base)
 
@@ -393,7 +443,7 @@ def allocation_sweep_point(
     out: Path,
     prompt: Any,
     train: list[dict[str, Any]],
-    heldout: list[dict[str, Any]],
+    heldout: dict[str, list[dict[str, Any]]],
     summary: dict[str, Any],
     n: int,
 ) -> None:
@@ -445,7 +495,12 @@ def finetune_allocation(
 
 
 def tuned_allocation_agreement(
-    args: argparse.Namespace, adapter: Path, n: int, heldout: list[dict[str, Any]], summary: dict[str, Any], row: dict
+    args: argparse.Namespace,
+    adapter: Path,
+    n: int,
+    heldout: dict[str, list[dict[str, Any]]],
+    summary: dict[str, Any],
+    row: dict,
 ) -> Any:
     """Agreement of a fine-tuned adapter under both decodings, into the summary and ``row``; :return: its planner."""
     from sb3_qmix.planners import LLMPlanner
@@ -454,8 +509,9 @@ def tuned_allocation_agreement(
     for decoding in ("sequential", "joint"):
         tuned.decoding = decoding
         name = f"fine-tuned on {n} ({decoding})"
-        summary["agreement"][name] = row[decoding] = allocation_agreement(tuned.allocate, heldout)
-        report_allocation(summary, name)
+        row[decoding] = measure_agreement(summary, name, tuned.allocate, heldout)
+        if "agreement_starts" in summary:
+            row[f"{decoding}_starts"] = summary["agreement_starts"][name]
     return tuned
 
 
@@ -484,6 +540,20 @@ def parse_args() -> argparse.Namespace:
         default=None,
         help="allocate mode: share of conflict states (two agents' nearest landmarks coincide) in "
         "each training set, drawn from the collected pool; default: as collected (about 25%%)",
+    )
+    parser.add_argument(
+        "--start-share",
+        type=float,
+        default=0.0,
+        help="allocate mode: share of episode-start states (agents far from the landmarks, about 80%% conflicts) "
+        "in each training set, collected apart from the rollout pool; the rest as --conflict-share draws it",
+    )
+    parser.add_argument(
+        "--n-heldout-starts",
+        type=int,
+        default=0,
+        help="allocate mode: held-out episode-start states, where an allocator asked once per episode is "
+        "asked; agreement on them is reported beside the held-out rollout states",
     )
     parser.add_argument(
         "--reuse-adapters",

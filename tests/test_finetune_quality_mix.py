@@ -1,0 +1,72 @@
+"""benchmarks/finetune_quality.py: how the allocation training sets are mixed, and the episode-start records."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sb3_qmix.finetune import collect_expert_dataset, read_dataset
+from sb3_qmix.planners.allocation import AllocationPrompt
+
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+
+
+@pytest.fixture(scope="module")
+def quality():
+    sys.path.insert(0, str(BENCHMARKS))  # the script imports its sibling ``common``
+    try:
+        spec = importlib.util.spec_from_file_location("finetune_quality", BENCHMARKS / "finetune_quality.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+    finally:
+        sys.path.remove(str(BENCHMARKS))
+    return module
+
+
+def test_interleave_keeps_each_order_and_the_share_in_every_prefix(quality):
+    first, rest = [("a", k) for k in range(30)], [("b", k) for k in range(100)]
+    out = quality.interleave(first, rest, 0.4)
+    assert sorted(out) == sorted(first + rest)
+    assert [x for x in out if x[0] == "a"] == first and [x for x in out if x[0] == "b"] == rest
+    for n in range(1, 76):  # while ``first`` lasts, every prefix holds about 40% of it
+        assert abs(sum(x[0] == "a" for x in out[:n]) - 0.4 * n) <= 1
+    assert out[75:] == rest[45:]  # then the rest, in order
+
+
+def test_start_records_are_episode_resets_with_more_conflicts_than_rollouts(quality, tmp_path):
+    args = argparse.Namespace(n_agents=3)
+    prompt = AllocationPrompt(facts=True)
+    starts = quality.collect_start_records(args, tmp_path / "starts.jsonl", prompt, 120, seed=5)
+    rollouts = read_dataset(collect_expert_dataset("simple_spread_v3", n_samples=120, path=tmp_path / "roll.jsonl",
+                                                   seed=5, mode="allocate", prompt=prompt, env_kwargs={"N": 3},
+                                                   progress=False))  # fmt: skip
+    start_obs, roll_obs = (quality.allocation_records_obs(r) for r in (starts, rollouts))
+    assert len(starts) == 120 and start_obs.shape == roll_obs.shape
+    assert np.all(start_obs[:, :, :2] == 0)  # every agent at rest: a reset state, never a moved one
+    assert np.mean(np.any(roll_obs[:, :, :2] != 0, axis=(1, 2))) > 0.9
+    assert len({tuple(o.ravel().round(4)) for o in start_obs}) == 120  # each a fresh reset
+    assert quality.nearest_conflicts(starts).mean() > quality.nearest_conflicts(rollouts).mean() + 0.3
+    assert quality.collect_start_records(args, tmp_path / "none.jsonl", prompt, 0, seed=5) == []
+
+
+def test_conflict_share_prefix_and_start_mix(quality, tmp_path):
+    prompt = AllocationPrompt()
+    records = read_dataset(collect_expert_dataset("simple_spread_v3", n_samples=300, path=tmp_path / "pool.jsonl",
+                                                  seed=1, mode="allocate", prompt=prompt, env_kwargs={"N": 3},
+                                                  progress=False))  # fmt: skip
+    conflicts = quality.nearest_conflicts(records)
+    assert 0.1 < conflicts.mean() < 0.5  # the rollout pool: mostly easy states
+    ordered = quality.with_conflict_share(records, 0.75, seed=0)
+    n_hard = int(conflicts.sum())
+    prefix = int(n_hard / 0.75)
+    assert abs(quality.nearest_conflicts(ordered[:prefix]).mean() - 0.75) < 0.02
+    starts = [dict(r, start=True) for r in records[:40]]
+    mixed = quality.interleave(starts, ordered, 0.4)[:100]
+    assert sum("start" in r for r in mixed) == 40
+    rollout_part = [r for r in mixed if "start" not in r]
+    assert rollout_part == ordered[:60]  # the rollout part keeps its conflict-share order

@@ -588,7 +588,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--warmup-ratio", type=float, default=0.05, help="warm-up steps as a fraction of all steps")
     parser.add_argument("--loss-on", default="actions", choices=["actions", "vocab"])
-    parser.add_argument("--dtype", default="bfloat16", help="base weights while training (bfloat16: AMX on this CPU)")
+    parser.add_argument("--dtype", default="auto",
+                        help="base weights while training; auto: bfloat16 where the CPU has it natively "
+                             "(AVX512-BF16, AMX), float32 elsewhere (the JSON records the one used)")  # fmt: skip
     parser.add_argument("--max-minutes", type=float, default=29.0, help="wall-clock guard on the fine-tune itself")
     parser.add_argument("--explore", type=float, default=0.1, help="collect_expert_dataset's exploration")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
@@ -599,7 +601,11 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--results", default=None, help="also write the JSON summary here")
     parser.add_argument("--skip-base", action="store_true", help="do not evaluate the base model")
     parser.add_argument("--references-only", action="store_true", help="only the non-LLM agreement references")
-    return parser.parse_args()
+    args = parser.parse_args()
+    from sb3_qmix.planners.llm_loading import resolve_dtype
+
+    args.dtype = str(resolve_dtype(args.dtype, "cpu")).removeprefix("torch.")  # emulated bfloat16 is several times slower
+    return args
 
 
 def main() -> None:

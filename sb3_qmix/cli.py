@@ -209,7 +209,9 @@ def add_finetune(subparsers: argparse._SubParsersAction) -> argparse.ArgumentPar
                         help="the --mode the dataset was collected with (default: the records' own)")  # fmt: skip
     parser.add_argument("--scale", type=float, default=None, help="the --scale the dataset was collected with")
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA when available)")
-    parser.add_argument("--dtype", default="float32", help="float32, bfloat16 (fastest on CPUs with AMX), float16")
+    parser.add_argument("--dtype", default="float32",
+                        help="float32, bfloat16 (fastest on CPUs with AMX), float16, or auto "
+                             "(bfloat16 where the CPU has it natively, else float32)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0, help="seed of the split, the adapter's init and the data order")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's own count)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")

@@ -189,7 +189,9 @@ def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: in
     """Agreement of ``allocate(obs) -> (n, n_agents)`` with the records' optimal (Hungarian) allocations.
 
     :return: per-agent agreement, per-state agreement (the whole allocation right), the latter
-        split into conflict states (:func:`nearest_conflicts`) and the others, and the time taken
+        split into conflict states (:func:`nearest_conflicts`) and the others, the mean extra
+        distance of the chosen allocation over the optimal one (what a wrong answer costs), and
+        the time taken
     """
     start, chosen_all = time.perf_counter(), []
     for begin in range(0, len(records), batch):
@@ -199,6 +201,7 @@ def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: in
     right, conflict = (chosen == optimal).all(axis=1), nearest_conflicts(records)
     return {
         "agreement": float((chosen == optimal).mean()),
+        "extra_distance": float(extra_distance(records, chosen).mean()),
         "state_agreement": float(right.mean()),
         "state_agreement_on_conflicts": float(right[conflict].mean()) if conflict.any() else None,
         "state_agreement_elsewhere": float(right[~conflict].mean()) if (~conflict).any() else None,
@@ -206,6 +209,26 @@ def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: in
         "valid": float(np.mean([len(set(row)) == len(row) for row in chosen.tolist()])),
         "seconds": round(time.perf_counter() - start, 1),
     }
+
+
+def extra_distance(records: list[dict[str, Any]], chosen: np.ndarray) -> np.ndarray:
+    """Summed agent-to-landmark distance of each chosen allocation minus that of the record's optimal one.
+
+    True distances of the state (env units; the prompt shows hundredths of them). 0 where the
+    allocation is optimal or as cheap.
+
+    :param chosen: landmark index of each agent, shape (n_records, n_agents)
+    :return: shape (n_records,)
+    """
+    from sb3_qmix.planners.tasks import get_task
+
+    view = get_task("simple_spread").parse(allocation_records_obs(records))
+    dist = np.linalg.norm(view.agent_pos[:, :, None, :] - view.landmark_pos[:, None, :, :], axis=-1)  # (R, N, L)
+
+    def total(allocation: np.ndarray) -> np.ndarray:
+        return np.take_along_axis(dist, allocation[..., None], axis=2)[..., 0].sum(axis=1)
+
+    return total(np.asarray(chosen)) - total(np.array([r["allocation"] for r in records]))
 
 
 def nearest_conflicts(records: list[dict[str, Any]]) -> np.ndarray:
@@ -400,7 +423,7 @@ def report_allocation(summary: dict[str, Any], name: str, key: str = "agreement"
     hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
     where = " on episode starts" if key == "agreement_starts" else ""
     print(f"  {name}{where}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
-          f"(conflict states {hard}, others {easy})", flush=True)  # fmt: skip
+          f"(conflict states {hard}, others {easy}), extra distance {v['extra_distance']:.4f}", flush=True)  # fmt: skip
 
 
 def save_summary(args: argparse.Namespace, out: Path, summary: dict[str, Any]) -> None:

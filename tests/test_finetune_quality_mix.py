@@ -70,3 +70,19 @@ def test_conflict_share_prefix_and_start_mix(quality, tmp_path):
     assert sum("start" in r for r in mixed) == 40
     rollout_part = [r for r in mixed if "start" not in r]
     assert rollout_part == ordered[:60]  # the rollout part keeps its conflict-share order
+
+
+def test_extra_distance_is_zero_for_the_optimum_and_the_cost_of_a_swap(quality, tmp_path):
+    args = argparse.Namespace(n_agents=3)
+    records = quality.collect_start_records(args, tmp_path / "starts.jsonl", AllocationPrompt(), 20, seed=2)
+    optimal = np.array([r["allocation"] for r in records])
+    assert np.allclose(quality.extra_distance(records, optimal), 0.0)
+    swapped = optimal[:, [1, 0, 2]]  # agents 1 and 2 exchange landmarks
+    extra = quality.extra_distance(records, swapped)
+    obs = quality.allocation_records_obs(records)
+    # simple_spread's own observation: landmark k relative to the agent at obs[4 + 2k : 6 + 2k]
+    rel = obs[:, :, 4:10].reshape(len(records), 3, 3, 2)
+    dist = np.linalg.norm(rel, axis=-1)
+    env, agent = np.arange(len(records))[:, None], np.arange(3)[None, :]
+    expected = dist[env, agent, swapped].sum(axis=1) - dist[env, agent, optimal].sum(axis=1)
+    assert np.allclose(extra, expected, atol=1e-5) and np.all(extra >= -1e-6) and np.any(extra > 0.01)

@@ -3,7 +3,9 @@
 Steps (all on CPU, the default model Gemma 3 270M from PyPI, converted into the cache on first use):
 
 1. collect ``--n-samples`` A* records (``collect_expert_dataset``, seed ``--seed``) for training and
-   ``--n-heldout`` records from other seeds for evaluation; both with the same exploration;
+   ``--n-heldout`` records from other seeds for evaluation; both with the same exploration
+   (allocation mode: ``--start-share`` adds episode starts to the training set and
+   ``--n-heldout-starts`` a held-out set of them, the states an allocator asked once per episode sees);
 2. per-agent agreement with A* on the held-out states of the base model (shipped prompt, and the
    fine-tuning prompt if it differs), and of non-LLM references: random, the Hungarian policy,
    and A* itself run on the state rounded to the prompt's resolution (what the prompt tells the
@@ -40,6 +42,10 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 from common import team_returns  # noqa: E402
+
+#: seeds of the allocation mode's episode-start records: training ones at START_SEED + --seed, held-out ones at
+#: START_SEED - 1 (apart from the rollout seeds --seed and --heldout-seed and the team-return episodes)
+START_SEED = 3_000_000
 
 
 def load_avg() -> list[float]:
@@ -396,10 +402,6 @@ def measure_agreement(summary: dict[str, Any], name: str, allocate: Any, held: d
     return summary["agreement"][name]
 
 
-#: seeds of the episode-start records: training ones at START_SEED + --seed, held-out ones at START_SEED - 1
-START_SEED = 3_000_000
-
-
 def collect_start_records(args: argparse.Namespace, path: Path, prompt: Any, n: int, seed: int) -> list[dict[str, Any]]:
     """``n`` optimal-allocation records of episode starts (one-step episodes, so every state is a reset).
 
@@ -625,6 +627,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--skip-base", action="store_true", help="do not evaluate the base model")
     parser.add_argument("--references-only", action="store_true", help="only the non-LLM agreement references")
     args = parser.parse_args()
+    if not 0.0 <= args.start_share < 1.0:
+        parser.error(f"--start-share must be in [0, 1), got {args.start_share}: it is the share of each training set")
     from sb3_qmix.planners.llm_loading import resolve_dtype
 
     args.dtype = str(resolve_dtype(args.dtype, "cpu")).removeprefix("torch.")  # emulated bfloat16 is several times slower

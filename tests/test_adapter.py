@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 import pytest
 from pettingzoo.test import parallel_api_test
@@ -11,6 +13,7 @@ from toy_envs import ContinuousEnv, HeteroEnv
 
 from sb3_qmix.envs import ParallelEnvAdapter, TwoStepGame, make_ma_vec_env
 from sb3_qmix.envs.adapter import NO_OP
+from sb3_qmix.envs.make import env_factory
 from sb3_qmix.envs.mpe2_versions import mpe2_module
 
 simple_spread = mpe2_module("simple_spread")  # the installed mpe2 line's simple_spread (v3 in mpe2 1.1, v4 in 1.2)
@@ -114,6 +117,15 @@ def test_bad_inputs_raise_clear_errors():
     adapter.reset()
     with pytest.raises(ValueError, match="same agent set"):
         adapter.reset()
+
+
+def test_missing_mpe2_is_named_with_the_fix(monkeypatch):
+    """Without an importable mpe2, an mpe2 name says so, not "Unknown env 'x'. Did you mean 'x'?"."""
+    monkeypatch.setitem(sys.modules, "mpe2", None)  # makes `import mpe2` raise ImportError
+    with pytest.raises(ImportError, match=r"mpe2 cannot be imported .*pip install mpe2"):
+        env_factory("simple_spread_v3")
+    with pytest.raises(ValueError, match="Unknown env 'no_such_name'"):
+        env_factory("no_such_name")  # not mpe2-shaped: the usual message
 
 
 def test_make_ma_vec_env_by_name_path_and_callable():

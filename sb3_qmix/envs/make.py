@@ -14,7 +14,13 @@ from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecEnv,
 
 from sb3_qmix.envs.adapter import ParallelEnvAdapter, is_parallel_env
 from sb3_qmix.envs.gymma import gymma_factory
-from sb3_qmix.envs.mpe2_versions import SIMPLE_SPREAD_NAMES, is_simple_spread, resolve_mpe2_name
+from sb3_qmix.envs.mpe2_versions import (
+    SIMPLE_SPREAD_NAMES,
+    is_mpe2_shaped,
+    is_simple_spread,
+    mpe2_import_problem,
+    resolve_mpe2_name,
+)
 from sb3_qmix.envs.suggest import unknown_env_name_message, unknown_gym_id_message
 from sb3_qmix.envs.vec_lbf import VecLbf, lbf_port_kwargs, lbf_port_problem
 from sb3_qmix.envs.vec_rware import VecRware, rware_port_kwargs, rware_port_problem
@@ -83,6 +89,12 @@ def env_factory(env: str | Callable[..., Any]) -> Callable[..., Any]:
         factory = gymma_factory(env)  # an already registered gymnasium id
         if factory is not None:
             return factory
+        problem = mpe2_import_problem()
+        if problem is not None and is_mpe2_shaped(env):
+            raise ImportError(
+                f"{env!r} looks like an mpe2 env, and mpe2 cannot be imported ({problem}). Fix: `pip install mpe2` "
+                "(a dependency of sb3_qmix; `pip install sb3_qmix` installs it)."
+            )
         raise ValueError(unknown_env_name_message(env))
     module = importlib.import_module(f"mpe2.{installed}")
     return module.parallel_env

@@ -27,6 +27,20 @@ def is_simple_spread(name: object) -> bool:
     return name in SIMPLE_SPREAD_NAMES
 
 
+def is_mpe2_shaped(name: str) -> bool:
+    """:return: whether ``name`` has the shape of an mpe2 env name (``base_vN``)."""
+    return _VERSION.match(name) is not None
+
+
+def mpe2_import_problem() -> str | None:
+    """:return: why ``import mpe2`` fails (the exception, as text), or ``None`` when it imports."""
+    try:
+        import mpe2  # noqa: F401
+    except ImportError as exc:
+        return f"{type(exc).__name__}: {exc}"
+    return None
+
+
 def mpe2_names() -> list[str]:
     """:return: the versioned env modules of the installed mpe2 (``[]`` without mpe2)."""
     try:

@@ -3,29 +3,18 @@
 from __future__ import annotations
 
 import argparse
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from benchmark_scripts import load_benchmark
 
 from sb3_qmix.finetune import collect_expert_dataset, read_dataset
 from sb3_qmix.planners.allocation import AllocationPrompt
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-
 
 @pytest.fixture(scope="module")
 def quality():
-    sys.path.insert(0, str(BENCHMARKS))  # the script imports its sibling ``common``
-    try:
-        spec = importlib.util.spec_from_file_location("finetune_quality", BENCHMARKS / "finetune_quality.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    return module
+    return load_benchmark("finetune_quality")
 
 
 def test_interleave_keeps_each_order_and_the_share_in_every_prefix(quality):

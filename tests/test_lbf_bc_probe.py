@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-from pathlib import Path
-
 import numpy as np
 import torch as th
+from benchmark_scripts import load_benchmark
 
 from sb3_qmix.envs import make_ma_vec_env
 from sb3_qmix.envs.grid_states import lbf_layout
 from sb3_qmix.planners import LbfPlanner
 from sb3_qmix.qmix.agents import MlpAgent
 
-BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
-
 
 def probe_module():
-    sys.path.insert(0, str(BENCHMARKS))  # the script imports its sibling ``common``
-    try:
-        spec = importlib.util.spec_from_file_location("lbf_bc_probe", BENCHMARKS / "lbf_bc_probe.py")
-        module = importlib.util.module_from_spec(spec)
-        spec.loader.exec_module(module)
-    finally:
-        sys.path.remove(str(BENCHMARKS))
-    return module
+    return load_benchmark("lbf_bc_probe")
 
 
 def test_allocation_features_point_at_the_planned_item_and_cell():

@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "paired.py"
+from benchmark_scripts import load_benchmark
 
 
 def paired_module():
-    spec = importlib.util.spec_from_file_location("paired", SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("paired")
 
 
 def write_runs(root: Path, finals: dict[str, list[float]]) -> None:

@@ -8,7 +8,9 @@ steps, once per 25-step episode) before the allocator is asked again.
 
 Allocators: A* alone (it allocates with the Hungarian method on the true state every step),
 the Hungarian method through the executor (the oracle, at each ``--every``), the base Gemma 3
-270M (allocation mode, zero-shot) and each ``--adapter LABEL=PATH`` (a LoRA adapter from
+270M (allocation mode, zero-shot), with ``--rules`` the non-LLM rules of ``finetune_quality.py``
+(nearest free landmark in agent order, the rule on the facts prompt's numbers) and each
+``--adapter LABEL=PATH`` (a LoRA adapter from
 ``finetune_planner(mode="allocate")``, e.g. the ones ``finetune_quality.py --mode allocate``
 writes). Reported per row: team return (mean ± std over episodes), the paired difference
 against A* alone with a 95% t-interval over episodes, and the model queries made.
@@ -83,6 +85,8 @@ def main() -> None:
     parser.add_argument("--adapter", action="append", default=[], help="LABEL=PATH of an allocation-mode LoRA adapter")
     parser.add_argument("--decoding", default="joint", choices=["sequential", "joint"])
     parser.add_argument("--skip-base", action="store_true", help="leave out the base model")
+    parser.add_argument("--rules", action="store_true",
+                        help="also the non-LLM rules (nearest free landmark; the facts prompt's rule)")  # fmt: skip
     parser.add_argument("--backend", default="auto", choices=["auto", "torch", "llama.cpp"], help="LLMPlanner backend")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--episode-seed", type=int, default=2_000_000)
@@ -118,6 +122,14 @@ def main() -> None:
     for k in everys:
         oracle = ExecutedAllocator(hungarian, k)
         drive(f"Hungarian (true state), every {k}", oracle, lambda o=oracle: o.queries)
+    if args.rules:
+        from finetune_quality import allocation_references
+
+        rules = allocation_references(seed=0)
+        for name in ("nearest free landmark, agents in order", "rule on the conflict facts (facts prompt)"):
+            for k in everys:
+                rule = ExecutedAllocator(rules[name], k)
+                drive(f"{name}, every {k}", rule, lambda r=rule: r.queries)
     models: list[tuple[str, Any]] = [] if args.skip_base else [("base Gemma 3 270M", {})]
     models += [(f"fine-tuned on {label}", {"adapter": path}) for label, path in (a.split("=", 1) for a in args.adapter)]
     for label, kwargs in models:

@@ -196,8 +196,8 @@ def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: in
 
     :return: per-agent agreement, per-state agreement (the whole allocation right), the latter
         split into conflict states (:func:`nearest_conflicts`) and the others, the mean extra
-        distance of the chosen allocation over the optimal one (what a wrong answer costs), and
-        the time taken
+        distance of the chosen allocation over the optimal one (what a wrong answer costs), how
+        often it is the facts rule's (:func:`facts_rule`; per agent and per state), and the time taken
     """
     start, chosen_all = time.perf_counter(), []
     for begin in range(0, len(records), batch):
@@ -205,9 +205,12 @@ def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: in
     chosen = np.concatenate(chosen_all)
     optimal = np.array([r["allocation"] for r in records])
     right, conflict = (chosen == optimal).all(axis=1), nearest_conflicts(records)
+    as_rule = chosen == facts_rule_allocations(records)
     return {
         "agreement": float((chosen == optimal).mean()),
         "extra_distance": float(extra_distance(records, chosen).mean()),
+        "same_as_facts_rule": float(as_rule.mean()),
+        "state_same_as_facts_rule": float(as_rule.all(axis=1).mean()),
         "state_agreement": float(right.mean()),
         "state_agreement_on_conflicts": float(right[conflict].mean()) if conflict.any() else None,
         "state_agreement_elsewhere": float(right[~conflict].mean()) if (~conflict).any() else None,
@@ -275,6 +278,15 @@ def interleave(first: list[dict[str, Any]], rest: list[dict[str, Any]], share: f
             out.append(rest[j])
             j += 1
     return out
+
+
+def facts_rule_allocations(records: list[dict[str, Any]]) -> np.ndarray:
+    """:return: :func:`facts_rule` on each record's stated distances, shape (n_records, n_agents)"""
+    from sb3_qmix.planners.allocation import AllocationPrompt
+    from sb3_qmix.planners.tasks import get_task
+
+    view, prompt = get_task("simple_spread").parse(allocation_records_obs(records)), AllocationPrompt()
+    return np.stack([facts_rule(prompt.costs(view, e).astype(np.float64)) for e in range(view.n_envs)])
 
 
 def facts_rule(costs: np.ndarray) -> np.ndarray:
@@ -425,7 +437,8 @@ def report_allocation(summary: dict[str, Any], name: str, key: str = "agreement"
     hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
     where = " on episode starts" if key == "agreement_starts" else ""
     print(f"  {name}{where}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
-          f"(conflict states {hard}, others {easy}), extra distance {v['extra_distance']:.4f}", flush=True)  # fmt: skip
+          f"(conflict states {hard}, others {easy}), extra distance {v['extra_distance']:.4f}, "
+          f"the facts rule's allocation {v['state_same_as_facts_rule']:.3f} of states", flush=True)  # fmt: skip
 
 
 def save_summary(args: argparse.Namespace, out: Path, summary: dict[str, Any]) -> None:

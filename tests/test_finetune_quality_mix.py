@@ -75,3 +75,16 @@ def test_extra_distance_is_zero_for_the_optimum_and_the_cost_of_a_swap(quality, 
     env, agent = np.arange(len(records))[:, None], np.arange(3)[None, :]
     expected = dist[env, agent, swapped].sum(axis=1) - dist[env, agent, optimal].sum(axis=1)
     assert np.allclose(extra, expected, atol=1e-5) and np.all(extra >= -1e-6) and np.any(extra > 0.01)
+
+
+def test_agreement_reports_how_often_the_allocator_is_the_facts_rule(quality, tmp_path):
+    args = argparse.Namespace(n_agents=3)
+    records = quality.collect_start_records(args, tmp_path / "starts.jsonl", AllocationPrompt(), 40, seed=4)
+    rule = quality.allocation_references(seed=0)["rule on the conflict facts (facts prompt)"]
+    assert quality.allocation_agreement(rule, records)["state_same_as_facts_rule"] == 1.0
+    optimal = np.array([r["allocation"] for r in records])
+    ruled = quality.facts_rule_allocations(records)
+    assert 0 < (ruled != optimal).any(axis=1).sum() < len(records)  # starts: the rule is sometimes wrong
+    row = quality.allocation_agreement(lambda obs: optimal[: len(obs)], records, batch=len(records))
+    assert row["same_as_facts_rule"] == (ruled == optimal).mean() < 1.0
+    assert row["state_same_as_facts_rule"] == (ruled == optimal).all(axis=1).mean()

@@ -280,13 +280,18 @@ def interleave(first: list[dict[str, Any]], rest: list[dict[str, Any]], share: f
     return out
 
 
-def facts_rule_allocations(records: list[dict[str, Any]]) -> np.ndarray:
-    """:return: :func:`facts_rule` on each record's stated distances, shape (n_records, n_agents)"""
+def stated_costs(obs: np.ndarray) -> np.ndarray:
+    """:return: the agent-to-landmark distances the allocation prompt states (hundredths), shape (n, agents, landmarks)"""
     from sb3_qmix.planners.allocation import AllocationPrompt
     from sb3_qmix.planners.tasks import get_task
 
-    view, prompt = get_task("simple_spread").parse(allocation_records_obs(records)), AllocationPrompt()
-    return np.stack([facts_rule(prompt.costs(view, e).astype(np.float64)) for e in range(view.n_envs)])
+    view, prompt = get_task("simple_spread").parse(obs), AllocationPrompt()
+    return np.stack([prompt.costs(view, e) for e in range(view.n_envs)]).astype(np.float64)
+
+
+def facts_rule_allocations(records: list[dict[str, Any]]) -> np.ndarray:
+    """:return: :func:`facts_rule` on each record's stated distances, shape (n_records, n_agents)"""
+    return np.stack([facts_rule(c) for c in stated_costs(allocation_records_obs(records))])
 
 
 def facts_rule(costs: np.ndarray) -> np.ndarray:
@@ -316,14 +321,9 @@ def allocation_references(seed: int) -> dict[str, Any]:
     """Non-LLM allocators on the same states: random, nearest landmark in agent order, the facts rule, Hungarian."""
     from scipy.optimize import linear_sum_assignment
 
-    from sb3_qmix.planners.allocation import AllocationPrompt, decode_allocation
-    from sb3_qmix.planners.tasks import get_task
+    from sb3_qmix.planners.allocation import decode_allocation
 
-    task, prompt, rng = get_task("simple_spread"), AllocationPrompt(), np.random.default_rng(seed)
-
-    def costs(obs: np.ndarray) -> np.ndarray:
-        view = task.parse(obs)
-        return np.stack([prompt.costs(view, e) for e in range(view.n_envs)]).astype(np.float64)
+    rng, costs = np.random.default_rng(seed), stated_costs
 
     def rounded_hungarian(obs: np.ndarray) -> np.ndarray:
         return np.stack([linear_sum_assignment(c)[1] for c in costs(obs)])
@@ -349,6 +349,9 @@ def allocation_main(args: argparse.Namespace) -> None:
     train, heldout = collect_allocation_records(args, out, prompt, sweep, summary)
     for name, fn in allocation_references(args.seed).items():
         measure_agreement(summary, name, fn, heldout)
+    if args.references_only:  # no model, no team return
+        save_summary(args, out, summary)
+        return
     summary["team_return"] = {}
     drive_allocation(args, out, summary, "A*", AStarPlanner())
     if not args.skip_base:

@@ -323,15 +323,15 @@ def allocation_references(seed: int) -> dict[str, Any]:
 
     from sb3_qmix.planners.allocation import decode_allocation
 
-    rng, costs = np.random.default_rng(seed), stated_costs
+    rng = np.random.default_rng(seed)
 
     def rounded_hungarian(obs: np.ndarray) -> np.ndarray:
-        return np.stack([linear_sum_assignment(c)[1] for c in costs(obs)])
+        return np.stack([linear_sum_assignment(c)[1] for c in stated_costs(obs)])
 
     return {
         "random allocation": lambda obs: np.stack([rng.permutation(obs.shape[1]) for _ in range(len(obs))]),
-        "nearest free landmark, agents in order": lambda obs: decode_allocation(-costs(obs), "sequential"),
-        "rule on the conflict facts (facts prompt)": lambda obs: np.stack([facts_rule(c) for c in costs(obs)]),
+        "nearest free landmark, agents in order": lambda obs: decode_allocation(-stated_costs(obs), "sequential"),
+        "rule on the conflict facts (facts prompt)": lambda obs: np.stack([facts_rule(c) for c in stated_costs(obs)]),
         "Hungarian on the prompt's numbers (hundredths)": rounded_hungarian,
     }
 

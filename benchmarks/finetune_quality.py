@@ -76,6 +76,24 @@ def start_run(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
     return out, summary
 
 
+def wall_clock_limit(minutes: float, record: dict[str, Any]) -> Any:
+    """:return: a trainer callback that stops training once ``minutes`` have passed, noting the step in
+    ``record["stopped_by_wall_clock_at_step"]`` (``--max-minutes``: a run stopped early says so)."""
+    import transformers
+
+    class WallClockLimit(transformers.TrainerCallback):  # type: ignore[misc]
+        def on_train_begin(self, *a: Any, **k: Any) -> None:
+            self.start = time.perf_counter()
+
+        def on_step_end(self, args_: Any, state: Any, control: Any, **k: Any) -> Any:
+            if time.perf_counter() - self.start > 60 * minutes:
+                control.should_training_stop = True
+                record["stopped_by_wall_clock_at_step"] = int(state.global_step)
+            return control
+
+    return WallClockLimit()
+
+
 def batched(records: list[dict[str, Any]], size: int) -> Any:
     """Observation Dicts of ``size`` records at a time, with the records' expert actions."""
     for start in range(0, len(records), size):
@@ -438,7 +456,7 @@ def report_allocation(summary: dict[str, Any], name: str, key: str = "agreement"
     v = summary[key][name]
     keys = ("state_agreement_on_conflicts", "state_agreement_elsewhere")
     hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
-    where = " on episode starts" if key == "agreement_starts" else ""
+    where = {"agreement_starts": " on episode starts", "agreement_train": " on its training states"}.get(key, "")
     print(f"  {name}{where}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
           f"(conflict states {hard}, others {easy}), extra distance {v['extra_distance']:.4f}, "
           f"the facts rule's allocation {v['state_same_as_facts_rule']:.3f} of states", flush=True)  # fmt: skip
@@ -494,6 +512,8 @@ def allocation_sweep_point(
     instead (agreement only).
     """
     adapter = out / f"lora-{n}"
+    if args.n_train_check > 0:  # its own training states: how well it fits them, beside how well it generalises
+        heldout = {**heldout, "agreement_train": train[:n][: args.n_train_check]}
     if args.reuse_adapters and (adapter / "adapter_config.json").is_file():
         row = {"n_train": n, "adapter": str(adapter), "reused": True}  # trained by an earlier run: no times
         tuned_allocation_agreement(args, adapter, n, heldout, summary, row)
@@ -504,7 +524,7 @@ def allocation_sweep_point(
     tuned = tuned_allocation_agreement(args, adapter, n, heldout, summary, row)
     summary["finetunes"].append(row)
     print(f"fine-tuned on {n}: {result.steps} steps, {row['seconds']} s wall, {row['cpu_seconds']} s CPU, "
-          f"loss {result.train_loss:.3f}", flush=True)  # fmt: skip
+          f"loss {result.train_loss:.3f} (last 50 steps {row['final_loss']})", flush=True)  # fmt: skip
     save_summary(args, out, summary)
     for decoding in args.drive_decodings.split(","):
         tuned.decoding = decoding
@@ -520,15 +540,18 @@ def finetune_allocation(
     """
     from sb3_qmix.finetune import finetune_planner
 
-    load, start, cpu = load_avg(), time.perf_counter(), time.process_time()
+    load, start, cpu, stopped = load_avg(), time.perf_counter(), time.process_time(), {}
     result = finetune_planner(
         train, None, adapter, mode="allocate", prompt=prompt, lora_r=args.lora_r,
         lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
         learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
-        lora_layers=args.lora_layers,
+        lora_layers=args.lora_layers, callbacks=[wall_clock_limit(args.max_minutes, stopped)],
         training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
     )  # fmt: skip
-    row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4), "load_before": load,
+    last = result.loss_history[-5:]  # the fit at the end: train_loss averages the whole run
+    row = {"n_train": n, "steps": result.steps, "train_loss": round(result.train_loss, 4),
+           "final_loss": round(float(np.mean(last)), 4) if last else None,
+           "loss_history": [round(v, 4) for v in result.loss_history], **stopped, "load_before": load,
            "load_after": load_avg(),
            "seconds": round(time.perf_counter() - start, 1), "cpu_seconds": round(time.process_time() - cpu, 1),
            "adapter": str(adapter)}  # fmt: skip
@@ -551,8 +574,9 @@ def tuned_allocation_agreement(
         tuned.decoding = decoding
         name = f"fine-tuned on {n} ({decoding})"
         row[decoding] = measure_agreement(summary, name, tuned.allocate, heldout)
-        if "agreement_starts" in summary:
-            row[f"{decoding}_starts"] = summary["agreement_starts"][name]
+        for key, suffix in (("agreement_starts", "starts"), ("agreement_train", "train")):
+            if key in heldout:
+                row[f"{decoding}_{suffix}"] = summary[key][name]
     return tuned
 
 
@@ -595,6 +619,13 @@ def parse_args() -> argparse.Namespace:
         default=0,
         help="allocate mode: held-out episode-start states, where an allocator asked once per episode is "
         "asked; agreement on them is reported beside the held-out rollout states",
+    )
+    parser.add_argument(
+        "--n-train-check",
+        type=int,
+        default=0,
+        help="allocate mode: also measure each adapter's agreement on the first K of its own training states "
+        "(summary key agreement_train): a miss there is underfitting, a miss on held-out states alone is not",
     )
     parser.add_argument(
         "--reuse-adapters",
@@ -755,22 +786,8 @@ def finetune_and_measure(
     summary: dict[str, Any],
 ) -> tuple[Any, Any]:
     """Fine-tune within ``--max-minutes`` and measure the tuned planner's agreement; :return: the result and planner."""
-    import transformers
-
     from sb3_qmix.finetune import finetune_planner
     from sb3_qmix.planners import LLMPlanner
-
-    class WallClockLimit(transformers.TrainerCallback):  # type: ignore[misc]
-        """Stop training once ``--max-minutes`` have passed (the target: at most 30 minutes)."""
-
-        def on_train_begin(self, *a: Any, **k: Any) -> None:
-            self.start = time.perf_counter()
-
-        def on_step_end(self, args_: Any, state: Any, control: Any, **k: Any) -> Any:
-            if time.perf_counter() - self.start > 60 * args.max_minutes:
-                control.should_training_stop = True
-                summary["stopped_by_wall_clock_at_step"] = int(state.global_step)
-            return control
 
     adapter = out / "gemma-lora"
     summary["load_before_finetune"] = load_avg()
@@ -779,7 +796,8 @@ def finetune_and_measure(
         train, None, adapter, prompt=prompt, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
         lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps, learning_rate=args.lr,
         batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype, loss_on=args.loss_on,
-        training_args={"warmup_steps": args.warmup_ratio}, callbacks=[WallClockLimit()], logging_steps=10,
+        training_args={"warmup_steps": args.warmup_ratio}, callbacks=[wall_clock_limit(args.max_minutes, summary)],
+        logging_steps=10,
         progress=False,
     )  # fmt: skip
     summary["finetune_seconds"] = round(time.perf_counter() - start, 1)

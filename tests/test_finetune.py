@@ -134,8 +134,10 @@ def test_finetune_learns_the_expert_answer(tiny: tuple, tmp_path: Path) -> None:
     model, tokenizer = tiny
     result = finetune_planner(path, copy.deepcopy(model), tmp_path / "lora", tokenizer=tokenizer, max_steps=25,
                               learning_rate=2e-2, batch_size=8, eval_fraction=0.25, lora_dropout=0.0,
-                              progress=False)  # fmt: skip
+                              logging_steps=5, progress=False)  # fmt: skip
     assert result.eval_accuracy == 1.0 and result.eval_loss < 1.0
+    # the loss as logged, every 5 of the 25 steps: it falls as the answer is learnt
+    assert len(result.loss_history) == 5 and result.loss_history[-1] < result.loss_history[0]
 
 
 def test_dataset_from_another_prompt_is_refused(astar_dataset: Path, tiny: tuple, tmp_path: Path) -> None:

@@ -1,4 +1,4 @@
-"""benchmarks/finetune_quality.py: how the allocation training sets are mixed, and the episode-start records."""
+"""benchmarks/finetune_quality.py: the allocation training mixes, the episode-start records, the wall-clock guard."""
 
 from __future__ import annotations
 
@@ -88,3 +88,18 @@ def test_agreement_reports_how_often_the_allocator_is_the_facts_rule(quality, tm
     row = quality.allocation_agreement(lambda obs: optimal[: len(obs)], records, batch=len(records))
     assert row["same_as_facts_rule"] == (ruled == optimal).mean() < 1.0
     assert row["state_same_as_facts_rule"] == (ruled == optimal).all(axis=1).mean()
+
+
+def test_wall_clock_limit_stops_training_and_says_at_which_step(quality):
+    """``--max-minutes`` guards both modes' fine-tunes: past the limit the trainer is told to stop and
+    the step is recorded; within it, nothing happens."""
+    import transformers
+
+    for minutes, stops in ((0.0, True), (60.0, False)):
+        record: dict = {}
+        guard = quality.wall_clock_limit(minutes, record)
+        control, state = transformers.TrainerControl(), transformers.TrainerState(global_step=7)
+        guard.on_train_begin(None, state, control)
+        guard.on_step_end(None, state, control)
+        assert control.should_training_stop is stops
+        assert record == ({"stopped_by_wall_clock_at_step": 7} if stops else {})

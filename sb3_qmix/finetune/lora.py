@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -48,6 +48,8 @@ class FinetuneResult:
     :param eval_loss: held-out loss (None without held-out records)
     :param eval_accuracy_before: fraction of held-out agent actions the base model got right
     :param eval_accuracy: the same after fine-tuning
+    :param loss_history: the training loss as logged, one value every ``logging_steps`` steps
+        (``train_loss`` is their mean over the whole run; the last ones say how well it fits at the end)
     """
 
     output_dir: str
@@ -58,6 +60,7 @@ class FinetuneResult:
     eval_loss: float | None
     eval_accuracy_before: float | None
     eval_accuracy: float | None
+    loss_history: list[float] = field(default_factory=list)
 
 
 def record_mode(record: dict[str, Any]) -> str:
@@ -381,6 +384,7 @@ def finetune_planner(
         eval_loss=None if eval_loss is None else float(eval_loss),
         eval_accuracy_before=accuracy_before,
         eval_accuracy=accuracy,
+        loss_history=[float(entry["loss"]) for entry in trainer.state.log_history if "loss" in entry],
     )
     _write_planner_config(output_dir, planner, base_model, result)
     return result

@@ -388,8 +388,9 @@ def collect_allocation_records(
 
     :return: the training records (reordered to ``--conflict-share`` and mixed with
         ``--start-share`` episode starts when given) and the held-out sets by summary key:
-        ``"agreement"``, the rollout records, and ``"agreement_starts"``, ``--n-heldout-starts``
-        episode starts (when > 0)
+        ``"agreement"``, the rollout records, ``"agreement_starts"``, ``--n-heldout-starts``
+        episode starts (when > 0), and ``"agreement_train"``, the first ``--n-train-check`` training
+        records (when > 0; at most the smallest ``--sweep`` count, so every adapter was trained on them)
     """
     from sb3_qmix.finetune import collect_expert_dataset, read_dataset
 
@@ -416,6 +417,8 @@ def collect_allocation_records(
     if args.conflict_share is not None or args.start_share:
         summary["conflict_share"]["train_used"] = [float(nearest_conflicts(train[:n]).mean()) for n in sweep]
     held = {"agreement": heldout}
+    if args.n_train_check > 0:  # a prefix every sweep point trains on: how well each fits it, beside how it generalises
+        held["agreement_train"] = train[: min(args.n_train_check, *sweep)]
     if args.n_heldout_starts > 0:
         held["agreement_starts"] = collect_start_records(args, out / "heldout_starts.jsonl", prompt,
                                                          args.n_heldout_starts, START_SEED - 1)  # fmt: skip
@@ -456,7 +459,7 @@ def report_allocation(summary: dict[str, Any], name: str, key: str = "agreement"
     v = summary[key][name]
     keys = ("state_agreement_on_conflicts", "state_agreement_elsewhere")
     hard, easy = ("-" if v[k] is None else f"{v[k]:.3f}" for k in keys)
-    where = {"agreement_starts": " on episode starts", "agreement_train": " on its training states"}.get(key, "")
+    where = {"agreement_starts": " on episode starts", "agreement_train": " on training states"}.get(key, "")
     print(f"  {name}{where}: per agent {v['agreement']:.3f}, per state {v['state_agreement']:.3f} "
           f"(conflict states {hard}, others {easy}), extra distance {v['extra_distance']:.4f}, "
           f"the facts rule's allocation {v['state_same_as_facts_rule']:.3f} of states", flush=True)  # fmt: skip
@@ -512,8 +515,6 @@ def allocation_sweep_point(
     instead (agreement only).
     """
     adapter = out / f"lora-{n}"
-    if args.n_train_check > 0:  # its own training states: how well it fits them, beside how well it generalises
-        heldout = {**heldout, "agreement_train": train[:n][: args.n_train_check]}
     if args.reuse_adapters and (adapter / "adapter_config.json").is_file():
         row = {"n_train": n, "adapter": str(adapter), "reused": True}  # trained by an earlier run: no times
         tuned_allocation_agreement(args, adapter, n, heldout, summary, row)
@@ -624,8 +625,8 @@ def parse_args() -> argparse.Namespace:
         "--n-train-check",
         type=int,
         default=0,
-        help="allocate mode: also measure each adapter's agreement on the first K of its own training states "
-        "(summary key agreement_train): a miss there is underfitting, a miss on held-out states alone is not",
+        help="allocate mode: also measure agreement (each adapter's and the references') on the first K training "
+        "states, which every --sweep count trains on (summary key agreement_train): a miss there is underfitting",
     )
     parser.add_argument(
         "--reuse-adapters",

@@ -76,9 +76,12 @@ def start_run(args: argparse.Namespace) -> tuple[Path, dict[str, Any]]:
     return out, summary
 
 
-def wall_clock_limit(minutes: float, record: dict[str, Any]) -> Any:
-    """:return: a trainer callback that stops training once ``minutes`` have passed, noting the step in
-    ``record["stopped_by_wall_clock_at_step"]`` (``--max-minutes``: a run stopped early says so)."""
+def wall_clock_limit(minutes: float | None, record: dict[str, Any]) -> list[Any]:
+    """:return: the trainer callbacks for ``--max-minutes``: one that stops training once ``minutes``
+    have passed, noting the step in ``record["stopped_by_wall_clock_at_step"]`` (a run stopped early
+    says so); none for ``None``."""
+    if minutes is None:
+        return []
     import transformers
 
     class WallClockLimit(transformers.TrainerCallback):  # type: ignore[misc]
@@ -91,7 +94,7 @@ def wall_clock_limit(minutes: float, record: dict[str, Any]) -> Any:
                 record["stopped_by_wall_clock_at_step"] = int(state.global_step)
             return control
 
-    return WallClockLimit()
+    return [WallClockLimit()]
 
 
 def batched(records: list[dict[str, Any]], size: int) -> Any:
@@ -546,7 +549,7 @@ def finetune_allocation(
         train, None, adapter, mode="allocate", prompt=prompt, lora_r=args.lora_r,
         lora_alpha=args.lora_alpha, lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps,
         learning_rate=args.lr, batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype,
-        lora_layers=args.lora_layers, callbacks=[wall_clock_limit(args.max_minutes, stopped)],
+        lora_layers=args.lora_layers, callbacks=wall_clock_limit(args.max_minutes, stopped),
         training_args={"warmup_steps": args.warmup_ratio}, logging_steps=10, progress=False,
     )  # fmt: skip
     last = result.loss_history[-5:]  # the fit at the end: train_loss averages the whole run
@@ -664,7 +667,9 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--dtype", default="auto",
                         help="base weights while training; auto: bfloat16 where the CPU has it natively "
                              "(AVX512-BF16, AMX), float32 elsewhere (the JSON records the one used)")  # fmt: skip
-    parser.add_argument("--max-minutes", type=float, default=29.0, help="wall-clock guard on the fine-tune itself")
+    parser.add_argument("--max-minutes", type=float, default=None,
+                        help="wall-clock guard on each fine-tune itself (default: 29 in actions mode, the "
+                             "30-minute budget; none in allocate mode, whose documented runs give it)")  # fmt: skip
     parser.add_argument("--explore", type=float, default=0.1, help="collect_expert_dataset's exploration")
     parser.add_argument("--threads", type=int, default=2, help="torch threads")
     parser.add_argument("--seed", type=int, default=0)
@@ -675,6 +680,8 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--skip-base", action="store_true", help="do not evaluate the base model")
     parser.add_argument("--references-only", action="store_true", help="only the non-LLM agreement references")
     args = parser.parse_args()
+    if args.max_minutes is None and args.mode == "actions":
+        args.max_minutes = 29.0
     if not 0.0 <= args.start_share < 1.0:
         parser.error(f"--start-share must be in [0, 1), got {args.start_share}: it is the share of each training set")
     from sb3_qmix.planners.llm_loading import resolve_dtype
@@ -797,7 +804,7 @@ def finetune_and_measure(
         train, None, adapter, prompt=prompt, lora_r=args.lora_r, lora_alpha=args.lora_alpha,
         lora_dropout=args.lora_dropout, epochs=args.epochs, max_steps=args.max_steps, learning_rate=args.lr,
         batch_size=args.batch_size, eval_fraction=0.0, seed=args.seed, dtype=args.dtype, loss_on=args.loss_on,
-        training_args={"warmup_steps": args.warmup_ratio}, callbacks=[wall_clock_limit(args.max_minutes, summary)],
+        training_args={"warmup_steps": args.warmup_ratio}, callbacks=wall_clock_limit(args.max_minutes, summary),
         logging_steps=10,
         progress=False,
     )  # fmt: skip

@@ -92,14 +92,23 @@ def test_agreement_reports_how_often_the_allocator_is_the_facts_rule(quality, tm
 
 def test_wall_clock_limit_stops_training_and_says_at_which_step(quality):
     """``--max-minutes`` guards both modes' fine-tunes: past the limit the trainer is told to stop and
-    the step is recorded; within it, nothing happens."""
+    the step is recorded; within it, nothing happens; without it, no guard."""
     import transformers
 
     for minutes, stops in ((0.0, True), (60.0, False)):
         record: dict = {}
-        guard = quality.wall_clock_limit(minutes, record)
+        (guard,) = quality.wall_clock_limit(minutes, record)
         control, state = transformers.TrainerControl(), transformers.TrainerState(global_step=7)
         guard.on_train_begin(None, state, control)
         guard.on_step_end(None, state, control)
         assert control.should_training_stop is stops
         assert record == ({"stopped_by_wall_clock_at_step": 7} if stops else {})
+    assert quality.wall_clock_limit(None, {}) == []  # no --max-minutes in allocate mode: no guard
+
+
+def test_max_minutes_defaults_to_the_actions_budget_only(quality, monkeypatch):
+    """Actions mode keeps its 30-minute budget by default; allocation runs are not cut unless asked."""
+    for argv, minutes in ((["--mode", "actions"], 29.0), (["--mode", "allocate"], None),
+                          (["--mode", "allocate", "--max-minutes", "5"], 5.0)):  # fmt: skip
+        monkeypatch.setattr("sys.argv", ["finetune_quality.py", *argv, "--dtype", "float32"])
+        assert quality.parse_args().max_minutes == minutes

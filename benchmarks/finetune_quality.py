@@ -310,9 +310,14 @@ def stated_costs(obs: np.ndarray) -> np.ndarray:
     return np.stack([prompt.costs(view, e) for e in range(view.n_envs)]).astype(np.float64)
 
 
+def facts_rule_allocate(obs: np.ndarray) -> np.ndarray:
+    """The facts rule as an allocator: :func:`facts_rule` on each state's stated distances, shape (n, n_agents)."""
+    return np.stack([facts_rule(c) for c in stated_costs(obs)])
+
+
 def facts_rule_allocations(records: list[dict[str, Any]]) -> np.ndarray:
-    """:return: :func:`facts_rule` on each record's stated distances, shape (n_records, n_agents)"""
-    return np.stack([facts_rule(c) for c in stated_costs(allocation_records_obs(records))])
+    """:return: :func:`facts_rule_allocate` on the records' states, shape (n_records, n_agents)"""
+    return facts_rule_allocate(allocation_records_obs(records))
 
 
 def facts_rule(costs: np.ndarray) -> np.ndarray:
@@ -352,7 +357,7 @@ def allocation_references(seed: int) -> dict[str, Any]:
     return {
         "random allocation": lambda obs: np.stack([rng.permutation(obs.shape[1]) for _ in range(len(obs))]),
         "nearest free landmark, agents in order": lambda obs: decode_allocation(-stated_costs(obs), "sequential"),
-        "rule on the conflict facts (facts prompt)": lambda obs: np.stack([facts_rule(c) for c in stated_costs(obs)]),
+        "rule on the conflict facts (facts prompt)": facts_rule_allocate,
         "Hungarian on the prompt's numbers (hundredths)": rounded_hungarian,
     }
 

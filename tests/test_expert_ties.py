@@ -121,6 +121,8 @@ def test_label_ties_store_the_experts_ties_with_its_steps_and_train():
     assert np.take_along_axis(ties, labels[..., None], -1).all(), "an expert step's label is one of its ties"
     assert (ties.sum(-1) > 1).mean() > 0.1, "and often not the only one"
     assert not buf.ties[~expert & filled].any(), "the learner's own steps have none"
+    batch = buf.sample(4)
+    assert batch.ties is not None and batch.ties.shape == batch.action_mask[:, :-1].shape
 
 
 def test_label_ties_needs_a_planner_that_tells_them():
@@ -145,6 +147,7 @@ def test_unusable_ties_are_a_counted_failure_not_a_crash():
         model.learn(200, callback=callback)
     assert callback.n_failures == callback.n_queries > 0 and callback.n_expert_steps == 0
     assert not model.replay_buffer.ties.any()
+    assert model.replay_buffer.sample(2).ties is None, "no ties stored: samples skip the all-False copy"
 
 
 def test_a_buffer_saved_before_ties_loads_with_none_and_samples():
@@ -152,9 +155,9 @@ def test_a_buffer_saved_before_ties_loads_with_none_and_samples():
     model = QMIX("MlpPolicy", env, ensemble_size=2, seed=0, **FAST)
     model.learn(120)
     state = dict(model.replay_buffer.__dict__)
-    del state["ties"], state["pending_ties"]  # what an earlier version pickled
+    del state["ties"], state["pending_ties"], state["any_ties"]  # what an earlier version pickled
     old = type(model.replay_buffer).__new__(type(model.replay_buffer))
     old.__setstate__(state)
-    assert old.ties.shape == (*old.labels.shape, 6) and not old.ties.any()
+    assert old.ties.shape == (*old.labels.shape, 6) and not old.ties.any() and not old.any_ties
     batch = old.sample(4)
-    assert batch.ties.shape == batch.action_mask[:, :-1].shape
+    assert batch.ties is None and batch.labels.shape == batch.action_mask[:, :-1].shape[:-1]

@@ -120,6 +120,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.expert = np.zeros((E, L), dtype=np.float32)
         self.labels = np.full((E, L, n_agents), -1, dtype=np.int64)
         self.ties = np.zeros((E, L, n_agents, n_actions), dtype=bool)  # the expert's equally good actions, if it told
+        self.any_ties = False  # whether any were ever written: samples skip copying an all-False array
         self.lengths = np.zeros(E, dtype=np.int64)  # steps written per slot (burn-in included)
         self.burn = np.zeros(E, dtype=np.int64)  # leading burn-in steps per slot (not learnt from)
         self.expert_steps = np.zeros(E, dtype=np.int64)  # expert-chosen steps per slot (burn-in excluded)
@@ -160,6 +161,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         if "ties" not in state:
             self.ties = np.zeros((*self.labels.shape, self.action_mask.shape[-1]), dtype=bool)
             self.pending_ties = None
+        self.__dict__.setdefault("any_ties", bool(self.ties.any()))
         if "expert_steps" not in state:
             self.expert_steps = self.expert.sum(axis=1).astype(np.int64)
             self.burn = np.zeros(self.n_episodes, dtype=np.int64)
@@ -269,6 +271,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.expert[slots, t] = expert
         self.labels[slots, t] = np.where(expert[:, None], action, labels)  # an expert's own action is its label
         self.ties[slots, t] = False if ties is None else ties
+        self.any_ties = self.any_ties or (ties is not None and bool(np.any(ties)))
         np.add.at(self.expert_steps, slots, expert.astype(np.int64))
         self._write_obs(slots, t + 1, next_obs, np.arange(self.n_envs))
         self._step = t + 1
@@ -378,7 +381,7 @@ class EpisodeReplayBuffer(ReplayBuffer):
             labels=th.as_tensor(self.labels[batch_inds, :T], device=self.device),
             indices=batch_inds,
             bootstrap=to(self.bootstrap[batch_inds]) if getattr(self, "bootstrap", None) is not None else None,
-            ties=th.as_tensor(self.ties[batch_inds, :T], device=self.device),
+            ties=th.as_tensor(self.ties[batch_inds, :T], device=self.device) if self.any_ties else None,
         )
 
     def reset(self) -> None:
@@ -388,6 +391,8 @@ class EpisodeReplayBuffer(ReplayBuffer):
         self.lengths[:] = 0
         self.burn[:] = 0
         self.expert_steps[:] = 0
+        self.ties[:] = False
+        self.any_ties = False
         self._slot[:] = -1
         self._step[:] = 0
         self._n_transitions = 0

@@ -58,8 +58,8 @@ def rollout_returns(
     live = np.ones(n, dtype=bool)
     obs = list(observations)
     for t in range(max_steps):
-        idx = np.flatnonzero(live)
-        if idx.size == 0:
+        idx = np.flatnonzero(live).tolist()
+        if not idx:
             return total
         policy = expert if (expert is not None and t < expert_steps) else learner
         actions, _ = policy.predict(stack([obs[i] for i in idx]), deterministic=True)

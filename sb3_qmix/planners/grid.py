@@ -84,6 +84,8 @@ class GridPlanner(BasePlanner):
     reads = "state"
     strict_mask = False
 
+    task: GridTask  # (the base's TaskAdapter, narrowed: grid planners parse the global state)
+
     def __init__(self, task: TaskLike, task_class: type[GridTask]) -> None:
         super().__init__(task, task_class)
 
@@ -173,10 +175,10 @@ def spacetime_astar(
             parent[nk] = key
             heapq.heappush(heap, (nt + hn, hn, nt, nxt))
     path = []
-    key: tuple[int, int] | None = best
-    while key is not None:
-        path.append(key[1])
-        key = parent[key]
+    cursor: tuple[int, int] | None = best
+    while cursor is not None:
+        path.append(cursor[1])
+        cursor = parent[cursor]
     return path[::-1], found
 
 

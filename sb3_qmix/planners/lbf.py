@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import itertools
 from collections import OrderedDict, deque
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -201,6 +202,7 @@ class LbfPlanner(GridPlanner):
             return (-served, together, total), cells_of
 
         n_food = len(w.food)
+        candidates: Iterator[tuple[int, ...]]
         if n_food**n <= self.max_allocations:
             candidates = itertools.product(range(n_food), repeat=n)
         else:  # greedy: everyone to the item the whole team reaches soonest, as a fallback
@@ -252,7 +254,8 @@ class LbfPlanner(GridPlanner):
         heur = [maps[food_of[i]].get(target[i]) if food_of[i] >= 0 else None for i in range(n)]
         # loading and arrived agents first (they stay), then the nearest to their cells
         def rank(i: int) -> tuple[bool, bool, float, int]:
-            return (i not in loading, starts[i] != target[i], heur[i][starts[i]] if heur[i] else 0.0, i)
+            h = heur[i]
+            return (i not in loading, starts[i] != target[i], h[starts[i]] if h else 0.0, i)
 
         order = sorted(range(n), key=rank)
         best: tuple[int, list[list[int]]] | None = None
@@ -260,12 +263,14 @@ class LbfPlanner(GridPlanner):
             res = Reservations(n_cells, horizon)
             paths: list[list[int]] = [[] for _ in range(n)]
             failed = []
-            for rank, i in enumerate(order):
-                waiting = {starts[j] for j in order[rank + 1 :]}
+            for position, i in enumerate(order):
+                waiting = {starts[j] for j in order[position + 1 :]}
                 if i in loading or starts[i] == target[i]:
                     paths[i], found = [starts[i], starts[i]], True
                 else:
-                    h = heur[i] if heur[i] is not None else self.distances(w, target[i], blocked)
+                    h = heur[i]
+                    if h is None:
+                        h = self.distances(w, target[i], blocked)
                     paths[i], found = self._search(w, starts[i], target[i], h, blocked, res, waiting, horizon)
                 if not found:
                     failed.append(i)

@@ -31,7 +31,13 @@ import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 
-from finetune_quality import allocation_records_obs, facts_rule_allocate, nearest_conflicts, stated_costs  # noqa: E402
+from finetune_quality import (  # noqa: E402
+    allocation_records_obs,
+    allocations,
+    facts_rule_allocate,
+    nearest_conflicts,
+    stated_costs,
+)
 
 #: margin bins, hundredths: [0, 5), [5, 10), [10, 20), [20, 40), [40, inf)
 EDGES = (0, 5, 10, 20, 40)
@@ -109,9 +115,7 @@ def main() -> None:
         planner.decoding = decoding
         for name, records in sets.items():
             start = time.perf_counter()
-            obs = allocation_records_obs(records)
-            chosen = np.concatenate([planner.allocate(obs[b : b + 25]) for b in range(0, len(obs), 25)])
-            rows = errors_by_margin(records, chosen)
+            rows = errors_by_margin(records, allocations(planner.allocate, records))
             out["rows"][f"{name}/{decoding}"] = rows
             print(f"{name}, {decoding} ({time.perf_counter() - start:.0f} s, {out['cpu_capability']}):", flush=True)
             for r in rows:

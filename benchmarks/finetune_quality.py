@@ -212,6 +212,12 @@ def allocation_records_obs(records: list[dict[str, Any]]) -> np.ndarray:
     return np.array([r["obs"] for r in records], dtype=np.float32)
 
 
+def allocations(allocate: Any, records: list[dict[str, Any]], batch: int = 25) -> np.ndarray:
+    """:return: ``allocate(obs) -> (n, n_agents)`` on the records' states, ``batch`` at a time, shape (n_records, n_agents)"""
+    obs = allocation_records_obs(records)
+    return np.concatenate([np.asarray(allocate(obs[begin : begin + batch])) for begin in range(0, len(obs), batch)])
+
+
 def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: int = 25) -> dict[str, Any]:
     """Agreement of ``allocate(obs) -> (n, n_agents)`` with the records' optimal (Hungarian) allocations.
 
@@ -220,10 +226,8 @@ def allocation_agreement(allocate: Any, records: list[dict[str, Any]], batch: in
         distance of the chosen allocation over the optimal one (what a wrong answer costs), how
         often it is the facts rule's (:func:`facts_rule`; per agent and per state), and the time taken
     """
-    start, chosen_all = time.perf_counter(), []
-    for begin in range(0, len(records), batch):
-        chosen_all.append(np.asarray(allocate(allocation_records_obs(records[begin : begin + batch]))))
-    chosen = np.concatenate(chosen_all)
+    start = time.perf_counter()
+    chosen = allocations(allocate, records, batch)
     optimal = np.array([r["allocation"] for r in records])
     right, conflict = (chosen == optimal).all(axis=1), nearest_conflicts(records)
     as_rule = chosen == facts_rule_allocations(records)
